@@ -1,0 +1,42 @@
+"""Errors raised at the library's boundary.
+
+Every check of user input raises :class:`InputError` (a ``ValueError``) with a one-line message
+that names the offending argument, field or file. The CLI turns it into one line on stderr and
+exit code 2. Inside jitted code nothing raises: masks and sentinels are used instead.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+class InputError(ValueError):
+    """Bad input given by the user. The message is one line and names the problem."""
+
+
+def as_finite_array(x, name: str, *, shape: tuple | None = None, dtype=np.float64) -> np.ndarray:
+    """Convert ``x`` to a NumPy array and check it is finite and (optionally) of ``shape``.
+
+    ``shape`` may contain ``None`` for a free dimension. Raises :class:`InputError`.
+    """
+    try:
+        a = np.asarray(x, dtype=dtype)
+    except (TypeError, ValueError) as e:
+        raise InputError(f"{name}: not a numeric array ({e})") from None
+    if shape is not None:
+        if a.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, a.shape)):
+            want = "x".join("N" if s is None else str(s) for s in shape) or "scalar"
+            raise InputError(f"{name}: expected shape {want}, got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise InputError(f"{name}: contains NaN or infinite values")
+    return a
+
+
+def check_positive(x, name: str, *, allow_zero: bool = False) -> np.ndarray:
+    """Check that every entry of ``x`` is finite and > 0 (or >= 0). Raises :class:`InputError`."""
+    a = as_finite_array(x, name)
+    bad = a < 0 if allow_zero else a <= 0
+    if np.any(bad):
+        rel = ">= 0" if allow_zero else "> 0"
+        raise InputError(f"{name}: must be {rel}, got {a.ravel()[np.argmax(bad.ravel())]!r}")
+    return a
