@@ -1,0 +1,365 @@
+"""Dual filter over pose and mass (Dutta et al. 2023; the paper's Sec. II-D; METHOD.md Sec. 6).
+
+The belief is a joint Gaussian ``N(mean [4], cov [4, 4])`` over ``s = (x, y, theta, m)``. One step:
+
+1. **Prediction** with ``C`` Monte-Carlo sigma points ``chi_j = mean + L eps_j`` (``L`` the
+   Cholesky factor, A10; by default the standard-normal draws are moment-matched, i.e. shifted
+   and whitened to exact zero mean and unit covariance, which removes the resampling noise that
+   otherwise makes C = 100 points overconfident; ``moment_match=False`` gives plain draws), mass
+   clamped to ``m_min`` for evaluating the models while the raw draws
+   enter the moments (A11 default: invalid points are kept so the variance is preserved), pose
+   propagated by the process model plus sampled diagonal process noise ``Q`` (A12 default),
+   moments with Bessel's correction (the paper's weight ``1/C`` biases the variance low step by
+   step) and theta averaged as residuals about the previous mean.
+2. **Parameter update** (Liu & West 2001): redraw ``C`` points from the predicted belief, weight
+   them by the observation likelihood in log space (log-sum-exp), and match moments with the
+   unbiased weighted variance (divided by ``1 - sum w^2``):
+   ``N(phi_bar, V)`` (A17 default, discount ``delta = 0.99``; literal option ``h^2 V``). By
+   default the weights use the tactile term alone (``mass_weights="tactile"``): the image carries
+   no information about mass (METHOD.md Sec. 4), and over 4,096 pixels its pose-driven weight
+   noise collapses the effective sample size. ``"joint"`` is the paper's literal form.
+3. **Conditional pose update**: Gaussian conditioning of the predicted pose on ``phi* = phi_bar``
+   (A18 standard form) followed by a UKF update (alpha = 1, kappa = 0, beta = 2; Thrun et al.
+   Table 3.4) using the push-through Woodbury identity, so the 4,098 x 4,098 innovation
+   covariance is never formed.
+4. **Recombination** ``bel(psi, phi) = bel(psi | phi) bel(phi)`` with the regression matrix
+   ``A = Sigma_psi,phi / Sigma_phi`` held fixed (A19 default, Bishop eq. 2.105, PSD by
+   construction); literal option: the predicted cross-covariance kept constant, then
+   eigenvalue clipping.
+
+The models are plain functions passed statically, written for one sigma point::
+
+    process_fn(params, pose [3], mass [], k) -> pose [3]
+    observe_fn(params, pose [3], mass [], k) -> (vision [Dv], touch [Dt])
+
+where ``params`` is any pytree (batched with the interactions) and ``k`` the step index. A whole
+interaction is one ``lax.scan``; a batch is a ``vmap`` of it (see :func:`run_batch`).
+Missing frames are masked: ``Observations.vision_valid`` / ``touch_valid`` switch a term off
+(its inverse noise becomes 0), so a dropped frame is a prediction-only step for that modality.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import Any, Callable, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vtcm_jax.errors import InputError, as_finite_array
+
+POSE_DIM = 3
+THETA = 2  # index of theta in the state
+
+
+class Belief(NamedTuple):
+    """Joint Gaussian belief over (x [m], y [m], theta [rad], m [kg])."""
+
+    mean: jax.Array  # [..., 4]
+    cov: jax.Array  # [..., 4, 4]
+
+
+class Observations(NamedTuple):
+    """Observations of one interaction, step ``k`` observing the state after step ``k``."""
+
+    vision: jax.Array  # [T, Dv] encoded image, flattened
+    touch: jax.Array  # [T, Dt] contact force, N (world frame, pusher on object)
+    vision_valid: jax.Array  # [T] bool; False masks the frame out
+    touch_valid: jax.Array  # [T] bool; False masks the reading out
+
+
+class FilterParams(NamedTuple):
+    """Tunable (differentiable, vmappable) filter parameters."""
+
+    q_diag: jax.Array  # [3] process-noise variances per step: m^2, m^2, rad^2
+    sigma_vision: jax.Array  # [] std of one encoded pixel (dimensionless)
+    sigma_touch: jax.Array  # [] std of one force component, N
+    delta: jax.Array  # [] Liu-West discount in (0, 1]; h^2 = 1 - a^2, a = (3 delta - 1) / (2 delta)
+    m_min: jax.Array  # [] smallest mass the models are evaluated at, kg (A11)
+
+
+def default_params(**overrides) -> FilterParams:
+    """Hand-tuned defaults (dt = 0.1 s steps, 64 x 64 depth images, forces in N)."""
+    p = dict(
+        q_diag=jnp.array([2e-4**2, 2e-4**2, 2e-3**2], jnp.float32),
+        sigma_vision=jnp.float32(0.5),
+        sigma_touch=jnp.float32(0.3),
+        delta=jnp.float32(0.99),
+        m_min=jnp.float32(0.01),
+    )
+    p.update({k: jnp.asarray(v, jnp.float32) for k, v in overrides.items()})
+    return FilterParams(**p)
+
+
+class FilterOptions(NamedTuple):
+    """Static choices (hashable). Defaults are METHOD.md's; the paper's literal forms are options."""
+
+    n_sigma: int = 100  # C, Monte-Carlo sigma points
+    mass_weights: str = "tactile"  # "tactile" (default) | "joint" (paper: vision + touch)
+    mass_variance: str = "moment"  # "moment": V (A17 default) | "literal": h^2 V
+    cross_cov: str = "chain"  # "chain": A fixed, Bishop 2.105 (A19) | "literal": constant + clip
+    zero_weak_cross: bool = False  # zero A when |corr| < 2 / sqrt(C) (Monte-Carlo noise)
+    moment_match: bool = True  # draws with exact sample mean and covariance (variance reduction)
+    var_floor: float = 1e-8  # floor on variances (kg^2, m^2) so a collapsed cloud stays PD
+
+
+class StepInfo(NamedTuple):
+    ess: jax.Array  # [] effective sample size of the parameter update
+    loglik: jax.Array  # [] log mean likelihood of the redrawn points (model evidence proxy)
+
+
+# ----------------------------------------------------------------------------- small pieces
+def _wrap(a):
+    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
+
+
+def _chol(cov, floor):
+    n = cov.shape[-1]
+    cov = 0.5 * (cov + cov.T) + floor * jnp.eye(n, dtype=cov.dtype)
+    return jnp.linalg.cholesky(cov)
+
+
+def _std_normal(key, C: int, n: int, moment_match: bool):
+    """``[C, n]`` standard-normal draws; with ``moment_match`` shifted and whitened so that their
+    sample mean is exactly 0 and their (Bessel-corrected) sample covariance exactly I."""
+    e = jax.random.normal(key, (C, n))
+    if not moment_match:
+        return e
+    e = e - jnp.mean(e, axis=0)
+    Le = jnp.linalg.cholesky(e.T @ e / (C - 1))
+    return jax.scipy.linalg.solve_triangular(Le, e.T, lower=True).T
+
+
+def _moments(points, ref_theta):
+    """Mean and covariance (weight 1/C) of ``points [C, 4]``; theta as residuals about ref."""
+    d_theta = _wrap(points[:, THETA] - ref_theta)
+    mean_theta = ref_theta + jnp.mean(d_theta)
+    pts = points.at[:, THETA].set(mean_theta + _wrap(points[:, THETA] - mean_theta))
+    mean = jnp.mean(pts, axis=0).at[THETA].set(mean_theta)
+    d = pts - mean
+    # Bessel's correction: the paper's weight 1/C loses 1 % of the variance per step, which over
+    # 50 steps (two draws each) makes the filter overconfident (NEES ~ 2)
+    return mean, d.T @ d / (points.shape[0] - 1)
+
+
+def _inv_noise(obs_v_valid, obs_t_valid, dv: int, dt: int, params: FilterParams):
+    """Diagonal of R^{-1} for (vision, touch); masked modalities get 0 (infinite noise)."""
+    rv = jnp.where(obs_v_valid, 1.0 / params.sigma_vision**2, 0.0) * jnp.ones(dv)
+    rt = jnp.where(obs_t_valid, 1.0 / params.sigma_touch**2, 0.0) * jnp.ones(dt)
+    return rv, rt
+
+
+def gaussian_loglik(pred, obs, r_inv):
+    """Unnormalised Gaussian log-likelihood ``-1/2 sum r_inv (pred - obs)^2`` (log space)."""
+    return -0.5 * jnp.sum(r_inv * (pred - obs) ** 2)
+
+
+def ukf_update(mean, cov, h: Callable, z, r_inv, *, alpha=1.0, kappa=0.0, beta=2.0):
+    """UKF measurement update of ``N(mean [n], cov [n, n])`` for ``z = h(x) + v``, ``v ~ N(0, R)``.
+
+    ``r_inv [D]`` is the diagonal of ``R^{-1}`` (0 masks an entry out). The innovation
+    covariance ``S = Zc W Zc^T + R`` is never formed: with ``G = Zc^T R^{-1} Zc`` (2n+1 square),
+    ``K (z - z_hat) = Xc W (I + G W)^{-1} Zc^T R^{-1} (z - z_hat)`` and
+    ``K S K^T = Xc W (I + G W)^{-1} G W Xc^T`` (push-through Woodbury identity, valid for any
+    weights). Theta residuals of the sigma points are wrapped. Returns ``(mean [n], cov [n, n])``.
+    """
+    n = mean.shape[0]
+    lam = alpha**2 * (n + kappa) - n
+    L = _chol((n + lam) * cov, 1e-12)
+    offsets = jnp.concatenate([jnp.zeros((1, n)), L.T, -L.T])  # [2n+1, n]
+    X = mean + offsets
+    wm = jnp.full(2 * n + 1, 0.5 / (n + lam)).at[0].set(lam / (n + lam))
+    wc = wm.at[0].add(1.0 - alpha**2 + beta)
+    Z = jax.vmap(h)(X)  # [2n+1, D]
+    z_hat = wm @ Z
+    Zc = Z - z_hat  # rows are the centred columns of the text
+    Xc = offsets  # X - mean (sigma points are symmetric, so the weighted mean is `mean`)
+    ZR = Zc * r_inv  # Zc^T R^{-1} as rows
+    G = ZR @ Zc.T  # [2n+1, 2n+1]
+    M = jnp.eye(2 * n + 1) + G * wc[None, :]  # I + G W
+    innov = ZR @ (z - z_hat)  # Zc^T R^{-1} (z - z_hat)
+    XW = Xc.T * wc  # Xc W, [n, 2n+1]
+    mean_new = mean + XW @ jnp.linalg.solve(M, innov)
+    KSK = XW @ jnp.linalg.solve(M, G * wc[None, :]) @ Xc
+    cov_new = cov - 0.5 * (KSK + KSK.T)
+    return mean_new, cov_new
+
+
+# ----------------------------------------------------------------------------- one step
+def filter_step(
+    belief: Belief,
+    k,
+    obs_k,
+    key,
+    *,
+    model_params: Any,
+    params: FilterParams,
+    process_fn: Callable,
+    observe_fn: Callable,
+    options: FilterOptions = FilterOptions(),
+) -> tuple[Belief, StepInfo]:
+    """One dual-filter step from the belief after step ``k - 1`` to the belief after step ``k``.
+
+    ``obs_k`` is ``(vision [Dv], touch [Dt], vision_valid [], touch_valid [])``.
+    """
+    C = options.n_sigma
+    zv, zt, v_ok, t_ok = obs_k
+    k_draw, k_q, k_redraw = jax.random.split(key, 3)
+
+    # 1. prediction
+    L = _chol(belief.cov, options.var_floor)
+    chi = belief.mean + _std_normal(k_draw, C, 4, options.moment_match) @ L.T
+    m_eval = jnp.maximum(chi[:, 3], params.m_min)  # A11: clamp for evaluation only
+    pose = jax.vmap(process_fn, (None, 0, 0, None))(model_params, chi[:, :3], m_eval, k)
+    pose = pose + _std_normal(k_q, C, 3, options.moment_match) * jnp.sqrt(params.q_diag)
+    pred = jnp.concatenate([pose, chi[:, 3:]], axis=1)
+    mu_bar, cov_bar = _moments(pred, belief.mean[THETA])
+
+    # 2. parameter update (Liu-West), weights in log space
+    Lb = _chol(cov_bar, options.var_floor)
+    chi2 = mu_bar + _std_normal(k_redraw, C, 4, options.moment_match) @ Lb.T
+    m2 = jnp.maximum(chi2[:, 3], params.m_min)
+    Zv, Zt = jax.vmap(observe_fn, (None, 0, 0, None))(model_params, chi2[:, :3], m2, k)
+    rv, rt = _inv_noise(v_ok, t_ok, zv.shape[-1], zt.shape[-1], params)
+    ll_t = jax.vmap(gaussian_loglik, (0, None, None))(Zt, zt, rt)
+    ll_v = jax.vmap(gaussian_loglik, (0, None, None))(Zv, zv, rv)
+    logw = ll_t if options.mass_weights == "tactile" else ll_t + ll_v
+    logw = jnp.where(jnp.isfinite(logw), logw, -jnp.inf)
+    lse = jax.scipy.special.logsumexp(logw)
+    w = jnp.exp(logw - lse)
+    ess = 1.0 / jnp.sum(w**2)
+    phi_bar = w @ chi2[:, 3]
+    # unbiased weighted variance (reliability weights): divide by 1 - sum w^2 = 1 - 1/ESS
+    V = w @ (chi2[:, 3] - phi_bar) ** 2 / jnp.maximum(1.0 - 1.0 / ess, 1.0 / C)
+    if options.mass_variance == "literal":
+        a = (3 * params.delta - 1) / (2 * params.delta)
+        V = (1 - a**2) * V
+    V = jnp.maximum(V, options.var_floor)
+
+    # 3. conditional pose: condition on phi* = phi_bar, then UKF on the full observation
+    s_pp, s_pm, s_mm = cov_bar[:3, :3], cov_bar[:3, 3], cov_bar[3, 3]
+    A = s_pm / s_mm
+    if options.zero_weak_cross:
+        corr = s_pm / jnp.sqrt(jnp.diag(s_pp) * s_mm + 1e-30)
+        A = jnp.where(jnp.abs(corr) < 2.0 / np.sqrt(C), 0.0, A)
+    mu_c = mu_bar[:3] + A * (phi_bar - mu_bar[3])
+    cov_c = s_pp - jnp.outer(A, A) * s_mm
+    cov_c = 0.5 * (cov_c + cov_c.T) + options.var_floor * jnp.eye(3)
+
+    def h(x):
+        v, t = observe_fn(model_params, x, jnp.maximum(phi_bar, params.m_min), k)
+        return jnp.concatenate([v, t])
+
+    z = jnp.concatenate([zv, zt])
+    mu_p, cov_p = ukf_update(mu_c, cov_c, h, z, jnp.concatenate([rv, rt]))
+
+    # 4. recombine
+    if options.cross_cov == "literal":
+        cov = jnp.zeros((4, 4)).at[:3, :3].set(cov_p).at[3, 3].set(V)
+        cov = cov.at[:3, 3].set(s_pm).at[3, :3].set(s_pm)
+        ev, U = jnp.linalg.eigh(cov)
+        cov = (U * jnp.maximum(ev, options.var_floor)) @ U.T
+    else:
+        cov_psi = cov_p + jnp.outer(A, A) * V
+        cov = jnp.zeros((4, 4)).at[:3, :3].set(cov_psi).at[3, 3].set(V)
+        cov = cov.at[:3, 3].set(A * V).at[3, :3].set(A * V)
+    mean = jnp.concatenate([mu_p, phi_bar[None]])
+    loglik = lse - jnp.log(C)
+    return Belief(mean, 0.5 * (cov + cov.T)), StepInfo(ess, loglik)
+
+
+class FilterResult(NamedTuple):
+    means: jax.Array  # [T+1, 4] (index 0 is the prior)
+    covs: jax.Array  # [T+1, 4, 4]
+    ess: jax.Array  # [T]
+    loglik: jax.Array  # [T]
+
+
+def run(
+    prior: Belief,
+    obs: Observations,
+    model_params: Any,
+    params: FilterParams,
+    *,
+    key,
+    process_fn: Callable,
+    observe_fn: Callable,
+    options: FilterOptions = FilterOptions(),
+) -> FilterResult:
+    """Filter one interaction of ``T`` steps as one ``lax.scan``. Pure and jittable."""
+    T = obs.vision.shape[0]
+    keys = jax.random.split(key, T)
+    step = partial(filter_step, model_params=model_params, params=params,
+                   process_fn=process_fn, observe_fn=observe_fn, options=options)
+
+    def body(bel, xs):
+        k, ob, kk = xs
+        bel, info = step(bel, k, ob, kk)
+        return bel, (bel, info)
+
+    _, (bels, infos) = jax.lax.scan(body, prior, (jnp.arange(T), tuple(obs), keys))
+    means = jnp.concatenate([prior.mean[None], bels.mean])
+    covs = jnp.concatenate([prior.cov[None], bels.cov])
+    return FilterResult(means, covs, infos.ess, infos.loglik)
+
+
+@partial(jax.jit, static_argnames=("process_fn", "observe_fn", "options"))
+def run_batch(prior: Belief, obs: Observations, model_params, params: FilterParams, *, keys,
+              process_fn, observe_fn, options: FilterOptions = FilterOptions()) -> FilterResult:
+    """Filter a batch of interactions in one jitted call: ``vmap`` of :func:`run` over the leading
+    axis of ``prior``, ``obs``, ``model_params`` and ``keys``; ``params`` is shared."""
+    f = partial(run, process_fn=process_fn, observe_fn=observe_fn, options=options)
+    return jax.vmap(lambda p, o, mp, k: f(p, o, mp, params, key=k))(prior, obs, model_params, keys)
+
+
+# ----------------------------------------------------------------------------- boundary checks
+def make_prior(pose0, mass_mean, mass_var, *, pose_var=(1e-6, 1e-6, 1e-4)) -> Belief:
+    """Initial belief: pose ``pose0 (x, y, theta)`` with small variances, mass ``N(mean, var)``.
+
+    Raises InputError for a non-positive variance or non-finite values.
+    """
+    pose0 = as_finite_array(pose0, "pose0", shape=(3,))
+    mm = float(as_finite_array(mass_mean, "prior mass mean", shape=()))
+    mv = float(as_finite_array(mass_var, "prior mass variance", shape=()))
+    pv = as_finite_array(pose_var, "prior pose variance", shape=(3,))
+    if mv <= 0:
+        raise InputError(f"prior mass variance must be > 0, got {mv}")
+    if np.any(pv <= 0):
+        raise InputError(f"prior pose variance must be > 0, got {pv.tolist()}")
+    mean = jnp.asarray(np.concatenate([pose0, [mm]]), jnp.float32)
+    cov = jnp.asarray(np.diag(np.concatenate([pv, [mv]])), jnp.float32)
+    return Belief(mean, cov)
+
+
+def make_observations(images, forces, *, image_size: int | None = None) -> Observations:
+    """Validate and pack one interaction's observations.
+
+    ``images [T, H, W]`` (encoded, see :mod:`vtcm_jax.camera`) and ``forces [T, 2]`` (N). A frame
+    or reading containing NaN is masked out (documented missing-data handling: that step uses
+    the prediction alone for that modality); infinities, wrong shapes, mismatched lengths, or no
+    valid reading at all raise InputError.
+    """
+    images = np.asarray(images, dtype=np.float32)
+    forces = np.asarray(forces, dtype=np.float32)
+    if images.ndim != 3:
+        raise InputError(f"images: expected shape [T, H, W], got {images.shape}")
+    if image_size is not None and images.shape[1:] != (image_size, image_size):
+        raise InputError(f"images: expected {image_size}x{image_size} frames, got "
+                         f"{images.shape[1]}x{images.shape[2]}")
+    if forces.ndim != 2 or forces.shape[1] != 2:
+        raise InputError(f"forces: expected shape [T, 2], got {forces.shape}")
+    if forces.shape[0] != images.shape[0]:
+        raise InputError(f"images and forces differ in length: {images.shape[0]} vs {forces.shape[0]}")
+    if images.shape[0] == 0:
+        raise InputError("observations: no time steps")
+    if np.isinf(images).any() or np.isinf(forces).any():
+        raise InputError("observations contain infinite values")
+    v_ok = ~np.isnan(images).reshape(len(images), -1).any(axis=1)
+    t_ok = ~np.isnan(forces).any(axis=1)
+    if not t_ok.any():
+        raise InputError("forces: no valid tactile reading (all NaN); mass is unobservable")
+    vision = np.where(v_ok[:, None], np.nan_to_num(images.reshape(len(images), -1)), 0.0)
+    touch = np.where(t_ok[:, None], np.nan_to_num(forces), 0.0)
+    return Observations(jnp.asarray(vision), jnp.asarray(touch), jnp.asarray(v_ok),
+                        jnp.asarray(t_ok))
