@@ -1,0 +1,125 @@
+"""Synthetic partial point clouds of superquadrics resting on the table, seen from the three
+initial views (vtcm_jax.camera.initial_view_cameras), and a pose-invariant surface distance.
+
+Shared by tests/test_shape.py and benchmarks/bench_shape.py. Host-side NumPy + trimesh, float64,
+independent of vtcm_jax.shape.
+
+Clouds: dense area-uniform samples of the true surface, kept per view where the surface faces the
+camera (for a convex body on the table that is exactly visibility) with a density proportional
+to ``cos(view angle) / distance^2`` (what a pinhole camera's pixels sample), Gaussian depth noise
+along the viewing ray, the table cut ``z > 2 mm`` and uniform outliers in the enlarged bounding
+box above the table.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+from vtcm_jax import camera as cam_mod
+from vtcm_jax.superquadric import to_mesh
+
+
+def _yaw(theta):
+    c, s = np.cos(theta), np.sin(theta)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def implicit_np(xc, beta):
+    """F of object-frame points ``[N, 3]`` (float64, NumPy)."""
+    e1, e2, a = beta[0], beta[1], np.asarray(beta[2:5])
+    u = np.abs(xc / a)
+    xy = u[:, 0] ** (2 / e2) + u[:, 1] ** (2 / e2)
+    return xy ** (e2 / e1) + u[:, 2] ** (2 / e1)
+
+
+def random_shape(rng) -> dict:
+    """A random shape and pose: eps in [0.15, 1.85], semi-axes 2-10 cm, random yaw, on the table."""
+    eps = rng.uniform(0.15, 1.85, 2)
+    a = rng.uniform(0.02, 0.10, 3)
+    yaw = rng.uniform(-np.pi, np.pi)
+    xy = rng.uniform(-0.03, 0.03, 2)
+    return dict(beta=np.concatenate([eps, a]), rotation=_yaw(yaw),
+                translation=np.array([xy[0], xy[1], a[2]]), yaw=yaw)
+
+
+def surface_samples(beta, rotation, translation, n: int, rng, *, res: int = 96):
+    """``n`` area-uniform world-frame points on the surface and their unit normals."""
+    mesh = to_mesh(beta, rotation, translation, n_eta=res, n_omega=2 * res)
+    pts, face = trimesh.sample.sample_surface(mesh, n, seed=int(rng.integers(2**31)))
+    nrm = mesh.face_normals[face]
+    # snap the chord-level offset onto the exact surface (radial projection)
+    xc = (pts - translation) @ rotation
+    f = implicit_np(xc, beta)
+    xc = xc * f[:, None] ** (-beta[0] / 2)
+    return xc @ rotation.T + translation, nrm
+
+
+def partial_cloud(shape: dict, rng, *, n_points: int = 2000, noise: float = 0.001,
+                  outlier_frac: float = 0.1, table_cut: float = 0.002) -> np.ndarray:
+    """A fused three-view cloud ``[n_points, 3]`` (m) of ``shape`` (see the module docstring)."""
+    beta, R, t = shape["beta"], shape["rotation"], shape["translation"]
+    dense, nrm = surface_samples(beta, R, t, 40 * n_points, rng)
+    cams = cam_mod.initial_view_cameras(target=(t[0], t[1]))
+    views = []
+    for cam in cams:  # three views
+        c = np.asarray(cam.position, dtype=np.float64)
+        v = c - dense
+        dist = np.linalg.norm(v, axis=1)
+        cos = np.sum(nrm * v, axis=1) / dist
+        w = np.where(cos > 0, cos / dist**2, 0.0)
+        keep = rng.random(len(w)) < w / w.max()
+        p = dense[keep]
+        ray = (p - c) / np.linalg.norm(p - c, axis=1, keepdims=True)
+        views.append(p + ray * rng.normal(0.0, noise, (len(p), 1)))
+    pts = np.concatenate(views)
+    pts = pts[pts[:, 2] > table_cut]
+    n_out = int(round(outlier_frac * n_points))
+    pts = pts[rng.choice(len(pts), n_points - n_out, replace=len(pts) < n_points - n_out)]
+    r = 1.2 * np.max(beta[2:4])
+    lo = np.array([t[0] - r, t[1] - r, table_cut])
+    hi = np.array([t[0] + r, t[1] + r, 1.2 * 2 * beta[4]])
+    out = rng.uniform(lo, hi, (n_out, 3))
+    cloud = np.concatenate([pts, out])
+    return cloud[rng.permutation(len(cloud))]
+
+
+def make_dataset(n: int, seed: int, *, n_points: int = 2000, noise=(0.0005, 0.002),
+                 outliers=(0.0, 0.3)):
+    """``n`` shapes and their clouds: (list of shape dicts, points [n, n_points, 3])."""
+    rng = np.random.default_rng(seed)
+    shapes, clouds = [], []
+    for _ in range(n):  # data generation, host side
+        s = random_shape(rng)
+        s["noise"] = rng.uniform(*noise)
+        s["outlier_frac"] = rng.uniform(*outliers)
+        shapes.append(s)
+        clouds.append(partial_cloud(s, rng, n_points=n_points, noise=s["noise"],
+                                    outlier_frac=s["outlier_frac"]))
+    return shapes, np.stack(clouds)
+
+
+def surface_distance(beta_a, R_a, t_a, beta_b, R_b, t_b, *, n: int = 20000, seed: int = 0) -> float:
+    """Symmetric mean surface distance between two posed superquadrics, m (world frame).
+
+    Each surface is sampled area-uniformly; a sample's distance to the other surface is the
+    distance to the tangent plane at its nearest sample there (second-order accurate for close
+    surfaces), or the distance to that sample when it is more than 3 sample spacings away.
+    """
+    rng = np.random.default_rng(seed)
+    pa, na = surface_samples(np.asarray(beta_a, float), np.asarray(R_a, float),
+                             np.asarray(t_a, float), n, rng)
+    pb, nb = surface_samples(np.asarray(beta_b, float), np.asarray(R_b, float),
+                             np.asarray(t_b, float), n, rng)
+
+    def one_way(p, q, nq):
+        tree = cKDTree(q)
+        dist, j = tree.query(p)
+        nn, _ = tree.query(q[:: max(1, len(q) // 2000)], k=2)
+        spacing = np.mean(nn[:, 1])  # typical sample spacing on q
+        plane = np.abs(np.sum((p - q[j]) * nq[j], axis=1))
+        return np.mean(np.where(dist < 3 * spacing, plane, dist))
+
+    return 0.5 * (one_way(pa, pb, nb) + one_way(pb, pa, na))
+
