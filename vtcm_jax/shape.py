@@ -88,6 +88,7 @@ class _Options(NamedTuple):  # static configuration (hashable)
     max_switches: int
     inner_steps: int
     switch_steps: int
+    mstep: str  # "lm" or "lbfgs"
 
 
 class _Carry(NamedTuple):
@@ -141,11 +142,11 @@ def _encode(beta, R, t):
                             jnp.stack([rz, ry, rx]), t])
 
 
-def _dist2(theta, x, opts, table_on, z_table):
-    """Squared radial distances ``[N]`` of the points ``x [N, 3]`` to the superquadric theta."""
+def _dist(theta, x, opts, table_on, z_table):
+    """Radial distances ``[N]`` of the points ``x [N, 3]`` to the superquadric theta."""
     beta, R, t = _decode(theta, opts, table_on, z_table)
     xc = (x - t) @ R  # R^T (x - t) per row
-    return jax.vmap(sq.radial_distance, (0, None))(xc, beta) ** 2
+    return jax.vmap(sq.radial_distance, (0, None))(xc, beta)
 
 
 def _posterior(d2, sigma2, log_outlier):
@@ -158,8 +159,8 @@ def _posterior(d2, sigma2, log_outlier):
 
 
 # ----------------------------------------------------------------------------- M-step
-def _minimise(fun, theta0, steps: int):
-    """``steps`` L-BFGS iterations (optax, zoom line search) from ``theta0``; returns the best."""
+def _lbfgs(fun, theta0, steps: int):
+    """``steps`` L-BFGS iterations (optax, zoom line search) on the scalar ``fun`` from ``theta0``."""
     opt = optax.lbfgs(memory_size=8)
     value_and_grad = optax.value_and_grad_from_state(fun)
 
@@ -174,6 +175,39 @@ def _minimise(fun, theta0, steps: int):
 
     theta, _ = jax.lax.fori_loop(0, steps, body, (theta0, opt.init(theta0)))
     return theta
+
+
+def _levenberg_marquardt(res, theta0, steps: int):
+    """``steps`` Levenberg-Marquardt iterations on ``sum(res(theta)^2)`` (METHOD.md Sec. 2: "1 to 3
+    warm-started iterations of bounded trust-region or Levenberg-Marquardt least squares"; the
+    bounds are in the parameter transforms). Forward-mode Jacobian ``[N, 11]``, Marquardt's
+    diagonal scaling, a step is kept only when it lowers the cost."""
+    eye = jnp.eye(theta0.shape[0], dtype=theta0.dtype)
+    jac = jax.jacfwd(lambda th: (res(th), res(th)), has_aux=True)
+
+    def body(_, c):
+        theta, lam, cost = c
+        J, r = jac(theta)
+        J = jnp.where(jnp.isfinite(J), J, 0.0)
+        H, g = J.T @ J, J.T @ r
+        step = -jnp.linalg.solve(H + lam * jnp.diag(jnp.diag(H)) + 1e-9 * eye, g)
+        new = theta + step
+        new_cost = jnp.sum(res(new) ** 2)
+        ok = jnp.isfinite(new_cost) & (new_cost < cost) & jnp.all(jnp.isfinite(new))
+        return (jnp.where(ok, new, theta), jnp.clip(jnp.where(ok, lam * 0.3, lam * 10.0), 1e-7, 1e7),
+                jnp.where(ok, new_cost, cost))
+
+    lam0 = jnp.asarray(1.0, theta0.dtype)  # cautious first step: the E-step weights are rough early
+    theta, _, _ = jax.lax.fori_loop(0, steps, body, (theta0, lam0, jnp.sum(res(theta0) ** 2)))
+    return theta
+
+
+def _minimise(dist_fn, p, theta0, steps: int, method: str):
+    """M-step: minimise ``J = sum_i p_i d_i^2`` over theta from ``theta0``."""
+    if method == "lbfgs":
+        return _lbfgs(lambda th: jnp.sum(p * dist_fn(th) ** 2), theta0, steps)
+    sp = jnp.sqrt(p)
+    return _levenberg_marquardt(lambda th: sp * dist_fn(th), theta0, steps)
 
 
 # ----------------------------------------------------------------------------- switching
@@ -292,7 +326,8 @@ def _fit_one(x, m, w0, table_z, opts: _Options, rel_tol, cost_tol, param_tol):
     xs, centre, s, theta0, sigma2_0, log_p0, table_on, z_table = _init(x, m, opts, table_z)
     w = m.astype(xs.dtype)
     log_outlier = jnp.log(w0) + log_p0 - jnp.log1p(-w0)
-    dist2 = lambda th: _dist2(th, xs, opts, table_on, z_table)
+    dist = lambda th: _dist(th, xs, opts, table_on, z_table)
+    dist2 = lambda th: dist(th) ** 2
 
     def weighted_cost(th, p):
         return jnp.sum(p * dist2(th))
@@ -300,7 +335,7 @@ def _fit_one(x, m, w0, table_z, opts: _Options, rel_tol, cost_tol, param_tol):
     def em_step(c: _Carry) -> _Carry:
         p = _posterior(dist2(c.theta), c.sigma2, log_outlier) * w
         fun = lambda th: weighted_cost(th, p)
-        theta = _minimise(fun, c.theta, opts.inner_steps)
+        theta = _minimise(dist, p, c.theta, opts.inner_steps, opts.mstep)
         cost = fun(theta)
 
         rel = (c.cost_prev - cost) / jnp.maximum(cost, 1e-30)
@@ -310,7 +345,7 @@ def _fit_one(x, m, w0, table_z, opts: _Options, rel_tol, cost_tol, param_tol):
             cands, valid = _candidates(theta, opts, table_on, z_table)
             c0 = jax.vmap(fun)(cands)
             order = jnp.argsort(jnp.where(valid, c0, jnp.inf))
-            opt_c = jax.vmap(lambda th: _minimise(fun, th, opts.switch_steps))(cands)
+            opt_c = jax.vmap(lambda th: _minimise(dist, p, th, opts.switch_steps, opts.mstep))(cands)
             cost_c = jax.vmap(fun)(opt_c)
             ok = valid & (cost_c < cost) & (cost_c < c.cost_prev) & jnp.isfinite(cost_c)
             ok_sorted = ok[order]
@@ -378,7 +413,8 @@ def _check_options(outlier_ratio, pose, table):
 
 def fit_superquadrics(points, mask=None, *, outlier_ratio: float = 0.1, pose: str = "yaw",
                       table: bool | str = "auto", table_z: float = 0.0, max_iters: int = 20,
-                      max_switches: int = 3, inner_steps: int = 10, switch_steps: int = 10,
+                      max_switches: int = 3, mstep: str = "lm", inner_steps: int = 3,
+                      switch_steps: int = 5,
                       rel_tol: float = 1e-3, cost_tol: float = 1e-8,
                       param_tol: float = 1e-4) -> SuperquadricFit:
     """Fit one superquadric per cloud, all clouds in one jitted, vmapped EMS program.
@@ -416,7 +452,7 @@ def fit_superquadrics(points, mask=None, *, outlier_ratio: float = 0.1, pose: st
     pts = np.pad(pts, ((0, 0), (0, cap - pts.shape[1]), (0, 0)))
     msk = np.pad(msk, ((0, 0), (0, cap - msk.shape[1])))
     opts = _Options(pose, table_s, int(max_iters), int(max_switches), int(inner_steps),
-                    int(switch_steps))
+                    int(switch_steps), mstep)
     f32 = lambda v: jnp.asarray(v, jnp.float32)
     return _fit_batch(jnp.asarray(pts), jnp.asarray(msk), f32(w0), f32(table_z), f32(rel_tol),
                       f32(cost_tol), f32(param_tol), opts=opts)
