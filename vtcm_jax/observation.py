@@ -1,0 +1,159 @@
+"""Visuo-tactile observation model of the dual filter (METHOD.md Sec. 5, Sec. 6 step 6).
+
+``z = [vec(I) (H W values, row-major); f (2 values)]`` with ``I`` the encoded image of
+:mod:`vtcm_jax.render` and ``f`` the planar force of the pusher on the object in the world frame
+(A16 default; :mod:`vtcm_jax.push`). For the default 64 x 64 image, ``D = 4098``.
+
+Noise: ``R = diag(sigma_V^2 1_{HW}, sigma_T^2 1_2)``; the paper writes the sigmas inside
+``diag(R)``, read here as standard deviations and squared (METHOD.md Sec. 5).
+
+The log-likelihood is computed in log space (a sum of squared residuals, never an ``exp``), so it
+is finite over all 4,098 dimensions; a boolean mask marks observed entries (missing frames or
+readings contribute exactly 0, and NaN there is harmless).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vtcm_jax import push as push_model
+from vtcm_jax import render as render_model
+from vtcm_jax.camera import Camera
+from vtcm_jax.errors import InputError, as_finite_array, check_positive
+
+N_FORCE = 2
+_LOG_2PI = float(np.log(2.0 * np.pi))
+
+
+def observation_vector(image, force):
+    """``z [H W + 2]`` from ``image [H, W]`` and ``force [2]`` (N)."""
+    return jnp.concatenate([jnp.reshape(image, (-1,)), jnp.reshape(force, (N_FORCE,))])
+
+
+def split_observation(z, n_pixels: int):
+    """Inverse of :func:`observation_vector`: ``(pixels [n_pixels], force [2])``."""
+    return z[:n_pixels], z[n_pixels:n_pixels + N_FORCE]
+
+
+def noise_diag(sigma_vision, sigma_touch, n_pixels: int = 64 * 64):
+    """Diagonal of R, ``[n_pixels + 2]`` variances, from standard deviations (image units, N)."""
+    sv = jnp.asarray(sigma_vision, jnp.float32)
+    st = jnp.asarray(sigma_touch, jnp.float32)
+    return jnp.concatenate([jnp.full(n_pixels, sv**2), jnp.full(N_FORCE, st**2)])
+
+
+def _terms(z_pred, z_obs, r_diag, mask):
+    """Per-entry ``(-1/2 (z_pred - z_obs)^2 / r, -1/2 log(2 pi r))``, 0 where masked out."""
+    m = jnp.ones(z_obs.shape, bool) if mask is None else mask
+    d = z_pred - jnp.where(m, z_obs, 0.0)  # double where: NaN in a masked entry never propagates
+    r = jnp.where(m, r_diag, 1.0)
+    quad = jnp.where(m, -0.5 * d * d / r, 0.0)
+    const = jnp.where(m, -0.5 * (_LOG_2PI + jnp.log(r)), 0.0)
+    return quad, const
+
+
+def gaussian_loglik(z_pred, z_obs, r_diag, mask=None, *, normalize: bool = True):
+    """``log N(z_obs; z_pred, diag(r_diag))`` for one prediction ``z_pred [D]``: ``[]``.
+
+    ``mask [D]`` (True = observed) drops entries. ``normalize=False`` returns only the quadratic
+    term ``-1/2 sum (z_pred - z_obs)^2 / r``, the filter's log weight (METHOD.md Sec. 6 step 6);
+    the constant is the same for every sigma point and cancels after log-sum-exp.
+    """
+    quad, const = _terms(z_pred, z_obs, r_diag, mask)
+    return jnp.sum(quad) + (jnp.sum(const) if normalize else 0.0)
+
+
+def loglik_terms(z_pred, z_obs, r_diag, mask=None, *, normalize: bool = True):
+    """``(vision [], touch [])`` parts of :func:`gaussian_loglik` (they sum to it).
+
+    For the option of weighting the mass update by the tactile term alone (METHOD.md Sec. 6).
+    """
+    quad, const = _terms(z_pred, z_obs, r_diag, mask)
+    ll = quad + const if normalize else quad
+    return jnp.sum(ll[:-N_FORCE]), jnp.sum(ll[-N_FORCE:])
+
+
+def predict_observation(cam: Camera, points, pose0, params: push_model.PushParams, pose, mass,
+                        pusher_pos, pusher_vel, dt, *, points_mask=None, gray=None,
+                        encoding: str = "depth", mode: str = "hard", soft=None, **soft_kw):
+    """Predicted ``z [H W + 2]`` for one sigma point: image of the cloud at ``pose`` and the force.
+
+    ``points [N, 3]`` is PC_0 in the world at ``pose0``; ``pose [3]``, ``mass []`` the sigma point;
+    ``pusher_pos [2]``, ``pusher_vel [2]`` the measured pusher at the time of ``pose``, so the
+    force is the push model's for that contact (METHOD.md Sec. 6 step 5). ``encoding`` and
+    ``mode`` ("hard" z-buffer or "soft" splatting) are static.
+    """
+    img = render_model.render(cam, points, pose0, pose, mode=mode, soft=soft, mask=points_mask,
+                              gray=gray, encoding=encoding, **soft_kw)
+    force = push_model.step(params, pose, mass, pusher_pos, pusher_vel, dt).force
+    return observation_vector(img, force)
+
+
+def predict_loglik(cam: Camera, points, pose0, params, poses, masses, pusher_pos, pusher_vel, dt,
+                   z_obs, r_diag, obs_mask=None, *, normalize: bool = True, **kw):
+    """Log-likelihoods ``[C]`` of ``z_obs`` for sigma points ``poses [C, 3]``, ``masses [C]``."""
+
+    def one(pose, mass):
+        z = predict_observation(cam, points, pose0, params, pose, mass, pusher_pos, pusher_vel,
+                                dt, **kw)
+        return gaussian_loglik(z, z_obs, r_diag, obs_mask, normalize=normalize)
+
+    return jax.vmap(one)(poses, masses)
+
+
+# ----------------------------------------------------------------------------- API boundary
+def make_observation(image, force, *, height: int = 64, width: int = 64,
+                     allow_missing: bool = False):
+    """Validated ``(z [H W + 2] float32, mask [H W + 2] bool)`` from an image and a force reading.
+
+    ``image`` must be ``[height, width]`` with values in [0, 1]; ``force`` ``[2]`` (N). ``None``
+    for either marks it missing (masked). NaN entries raise :class:`InputError` unless
+    ``allow_missing``, in which case they are masked out (contribute 0 to the likelihood).
+    """
+    parts, masks = [], []
+    for name, x, shape in (("image", image, (height, width)), ("force", force, (N_FORCE,))):
+        if x is None:
+            parts.append(np.zeros(shape, np.float32))
+            masks.append(np.zeros(shape, bool))
+            continue
+        try:
+            a = np.asarray(x, dtype=np.float64)
+        except (TypeError, ValueError) as e:
+            raise InputError(f"{name}: not a numeric array ({e})") from None
+        if a.shape != shape:
+            raise InputError(f"{name}: expected shape {shape}, got {a.shape}")
+        ok = np.isfinite(a)
+        if not ok.all() and not allow_missing:
+            raise InputError(f"{name}: contains NaN or infinite values (pass allow_missing=True "
+                             "to mask them)")
+        if name == "image" and np.any((a[ok] < 0) | (a[ok] > 1)):
+            raise InputError("image: values must lie in [0, 1] (the encoded image)")
+        parts.append(np.where(ok, a, 0.0).astype(np.float32))
+        masks.append(ok)
+    z = np.concatenate([p.reshape(-1) for p in parts])
+    return z, np.concatenate([m.reshape(-1) for m in masks])
+
+
+def make_noise(sigma_vision, sigma_touch, *, n_pixels: int = 64 * 64):
+    """Validated :func:`noise_diag` (standard deviations must be > 0)."""
+    sv = float(check_positive(sigma_vision, "sigma_vision"))
+    st = float(check_positive(sigma_touch, "sigma_touch"))
+    return noise_diag(sv, st, n_pixels)
+
+
+def check_observation(z, *, n_pixels: int = 64 * 64, mask=None) -> np.ndarray:
+    """Check a full observation vector ``z [n_pixels + 2]``; NaN is allowed only where masked."""
+    a = np.asarray(z, dtype=np.float64)
+    if a.shape != (n_pixels + N_FORCE,):
+        raise InputError(f"observation: expected {n_pixels + N_FORCE} values "
+                         f"({n_pixels} pixels + 2 force), got shape {a.shape}")
+    if mask is None:
+        return as_finite_array(a, "observation").astype(np.float32)
+    m = np.asarray(mask, bool)
+    if m.shape != a.shape:
+        raise InputError(f"observation mask: expected shape {a.shape}, got {m.shape}")
+    if not np.all(np.isfinite(a[m])):
+        raise InputError("observation: NaN or infinite values in entries marked observed")
+    return np.where(m, a, 0.0).astype(np.float32)
