@@ -67,7 +67,7 @@ def render_numpy(points_world, pose0, pose, K, R_cw, t_cw, height, width, z_near
 
 def render_numpy_batch(points_world, pose0, poses, K, R_cw, t_cw, height, width, z_near, z_far,
                        **kw) -> np.ndarray:
-    """Loop of :func:`render_numpy` over ``poses [C, 3]`` (one sigma point at a time): ``[C, H, W]``."""
+    """Loop of :func:`render_numpy` over ``poses [C, 3]``, one pose at a time: ``[C, H, W]``."""
     return np.stack([render_numpy(points_world, pose0, p, K, R_cw, t_cw, height, width,
                                   z_near, z_far, **kw) for p in np.asarray(poses)])
 

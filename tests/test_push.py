@@ -1,4 +1,4 @@
-"""Analytic push model against closed forms of quasi-static pushing (Mason 1986; Lynch et al. 1992)."""
+"""Analytic push model against closed forms of quasi-static pushing (Mason 1986; Lynch 1992)."""
 
 from __future__ import annotations
 
@@ -48,7 +48,7 @@ def test_push_through_centre_is_translation_with_force_mu_m_g(shape, theta):
 
 def test_mass_scales_force_never_motion():
     cps, dirs = push.candidate_pushes(BOX, (0.0, 0.0, 0.3), 6)
-    for cp, d in zip(np.asarray(cps), np.asarray(dirs)):
+    for cp, d in zip(np.asarray(cps), np.asarray(dirs), strict=True):
         p1, f1 = push.push_rollout(BOX, (0.0, 0.0, 0.3), 0.1, cp, d + [0.3, -0.2])
         p2, f2 = push.push_rollout(BOX, (0.0, 0.0, 0.3), 1.0, cp, d + [0.3, -0.2])
         np.testing.assert_array_equal(p1, p2)
@@ -78,9 +78,10 @@ def test_motion_cone_closed_form_disc():
     np.testing.assert_allclose(float(params.c), c, rtol=1e-3)
     phi_star = np.arctan((1 + Rd**2 / c**2) * mu_r)
     p = np.array([-Rd, 0.0])
-    for phi, mode in [(phi_star - 0.02, push.STICKING), (-(phi_star - 0.02), push.STICKING),
-                      (phi_star + 0.02, push.SLIDING_LEFT), (-(phi_star + 0.02), push.SLIDING_RIGHT),
-                      (0.0, push.STICKING), (np.pi / 2 + 0.1, push.SEPARATED)]:
+    cases = [(phi_star - 0.02, push.STICKING), (-(phi_star - 0.02), push.STICKING),
+             (phi_star + 0.02, push.SLIDING_LEFT), (-(phi_star + 0.02), push.SLIDING_RIGHT),
+             (0.0, push.STICKING), (np.pi / 2 + 0.1, push.SEPARATED)]
+    for phi, mode in cases:
         u = 0.025 * np.array([np.cos(phi), np.sin(phi)])
         _, out = _one_step(DISC, (0.0, 0.0, 0.0), 1.0, p, u, mu_r=mu_r)
         assert int(out.mode) == mode, (phi, int(out.mode))
@@ -192,14 +193,12 @@ def test_vmapped_step_and_gradients_finite():
 
 
 def test_rollout_no_recompile():
-    params = push.make_params(BOX)
     cps, dirs = push.candidate_pushes(BOX, (0.0, 0.0, 0.0), 3)
     fn = jax.jit(lambda prm, pose0, m, cp, d: push.rollout(prm, pose0, m, cp, d,
                                                            speed=jnp.float32(0.025), steps=5,
                                                            dt=jnp.float32(0.1)))
     calls = [(push.make_params(s), jnp.asarray(q, jnp.float32), jnp.float32(m), cps[i], dirs[i])
              for i, (s, q, m) in enumerate([(BOX, (0, 0, 0), 0.5), (DISC, (0.1, 0, 1.0), 0.2)])]
-    assert params is not None
     assert_no_recompile(fn, *calls)
 
 
@@ -216,7 +215,7 @@ def test_candidate_pushes_on_boundary_along_inward_normal():
     h = 1e-6
     def g(q):
         return np.abs(q[0] / BOX[2]) ** (2 / BOX[1]) + np.abs(q[1] / BOX[3]) ** (2 / BOX[1])
-    for q, d in zip(r, dirs @ R):
+    for q, d in zip(r, dirs @ R, strict=True):
         grad = np.array([(g(q + [h, 0]) - g(q - [h, 0])), (g(q + [0, h]) - g(q - [0, h]))])
         np.testing.assert_allclose(d, -grad / np.linalg.norm(grad), atol=2e-3)
 

@@ -125,7 +125,7 @@ def footprint_normal(r, eps2, ax, ay):
 
 
 def contact_frame(params: PushParams, pose, pusher_pos):
-    """Object-frame contact ``(r [2] pusher, r_c [2] contact point, n [2] inward normal, gap [] m)``."""
+    """Object-frame ``(r [2] pusher, r_c [2] contact point, n [2] inward normal, gap [] m)``."""
     e2, ax, ay = sq.cross_section(params.beta, 0.0)
     R = _rot(pose[2])
     r = R.T @ (pusher_pos - pose[:2])
@@ -140,8 +140,9 @@ def step(params: PushParams, pose, mass, pusher_pos, pusher_vel, dt) -> StepOut:
 
     ``pose [3]`` (m, rad), ``mass []`` kg, ``pusher_pos [2]`` m and ``pusher_vel [2]`` m/s in the
     world frame. The motion cone acts on ``v_p`` corrected by ``contact_gain`` times the normal
-    offset of the pusher from the contact point per ``dt`` (0 disables it). Mode 2 ("left") means ``v_p`` lies counter-clockwise of the motion cone (the
-    contact point slides with the edge ``v_+``), mode 3 clockwise (edge ``v_-``).
+    offset of the pusher from the contact point per ``dt`` (0 disables it). Mode 2 ("left")
+    means ``v_p`` lies counter-clockwise of the motion cone (the contact point moves along the
+    edge ``v_+``), mode 3 clockwise (edge ``v_-``).
     """
     r, rc, n, gap = contact_frame(params, pose, pusher_pos)
     R = _rot(pose[2])
@@ -155,7 +156,7 @@ def step(params: PushParams, pose, mass, pusher_pos, pusher_vel, dt) -> StepOut:
     vn = jnp.maximum(vp @ n + params.contact_gain * ((r - rc) @ n) / dt, 0.0)
     vp = vp + (vn - vp @ n) * n
 
-    # motion cone: images of the friction-cone edges under the SPD map f -> c^2 f + (r_perp.f) r_perp
+    # motion cone: the friction-cone edges under the SPD map f -> c^2 f + (r_perp . f) r_perp
     alpha = jnp.arctan(params.mu_r)
     rp = _perp(rc)
     to_vel = lambda f: c2 * f + (rp @ f) * rp

@@ -8,7 +8,8 @@ with a :class:`vtcm_jax.camera.Camera` (OpenCV pinhole; pixel (i, j) covers
 
 Encodings (A15): ``"depth"`` (the project's default, the A15 depth option): object pixel value
 ``clip((z_far - Z) / (z_far - z_near), 0, 1)`` of the camera-frame depth ``Z`` (m), background 0;
-``"luminance"``: the per-point gray value ``g_k`` in [0, 1] (A15 default of METHOD.md), background 0.
+``"luminance"``: the per-point gray value ``g_k`` in [0, 1] (METHOD.md's A15 default), background
+0.
 
 Two renderers, both written for one pose and vmapped over sigma points / interactions:
 
@@ -109,7 +110,7 @@ def _check_encoding(encoding, gray):
 
 def render_hard(cam: Camera, points, pose0, pose, *, mask=None, gray=None,
                 encoding: str = "depth"):
-    """Hard z-buffer image ``[height, width]`` of ``points [N, 3]`` moved from ``pose0`` to ``pose``.
+    """Hard z-buffer image ``[height, width]`` of ``points [N, 3]`` moved from pose0 to ``pose``.
 
     ``mask [N]`` (bool) marks real points of a padded cloud; ``gray [N]`` gives the luminance
     values (``encoding="luminance"``). ``encoding`` is static.
