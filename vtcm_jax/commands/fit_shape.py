@@ -1,0 +1,121 @@
+"""``vtcm fit-shape``: fit a superquadric (EMS) to a point cloud file, or to every cloud in a folder
+in one batched call."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import warnings
+
+from vtcm_jax.errors import InputError
+
+_HELP = """\
+Fit a superquadric to a point cloud by EMS (Liu et al. 2022; METHOD.md Sec. 2).
+
+Input: a cloud file in metres, world frame (table plane z = 0, z up): .npy (N x 3), .xyz/.txt/
+.pts/.csv (first three columns), or anything trimesh reads (.ply, .obj, .stl, ...). Rows with
+NaN/inf are dropped with a warning; fewer than 10 points, a flat or linear cloud, or a file that
+is not a point cloud is an error (exit 2).
+
+Output fields: eps1, eps2 (exponents), scale [ax, ay, az] (semi-axes, m, canonical ax >= ay),
+rotation (3 x 3, row-major), translation [x, y, z] (centre, m), sigma2 (inlier noise variance,
+m^2), inlier_fraction, iterations, switches. Convention:
+    world point = rotation @ canonical point + translation.
+
+--batch DIR fits every cloud file in DIR in ONE batched call and prints one entry per file; a
+bad file is reported in its entry ("error") and on stderr, and the others are still fitted.
+"""
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("fit-shape", help="fit a superquadric to a point cloud (m)",
+                              description=_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("file", nargs="?", help="point cloud file (m, world frame)")
+    p.add_argument("--batch", metavar="DIR", help="fit every cloud file in DIR in one call")
+    p.add_argument("--outlier-ratio", type=float, default=0.1, metavar="W",
+                   help="prior outlier probability w0 in (0, 1) (default 0.1)")
+    p.add_argument("--pose", choices=("yaw", "6dof"), default="yaw",
+                   help="pose model: yaw + translation with a vertical z-axis (default), or 6-DoF")
+    p.add_argument("--table", choices=("auto", "on", "off"), default="auto",
+                   help="tie the centre height to az above the table z = 0: per cloud when it "
+                        "rests on the table (auto, default), always, or never")
+    p.add_argument("--json", action="store_true", help="print JSON instead of a summary")
+    p.set_defaults(func=run)
+
+
+def _summary(name: str, d: dict) -> str:
+    if "error" in d:
+        return f"{name}: error: {d['error']}"
+    a, t = d["scale"], d["translation"]
+    return (f"{name}: eps1={d['eps1']:.3f} eps2={d['eps2']:.3f} "
+            f"scale=[{a[0]:.4f}, {a[1]:.4f}, {a[2]:.4f}] m "
+            f"centre=[{t[0]:.4f}, {t[1]:.4f}, {t[2]:.4f}] m "
+            f"inliers={100 * d['inlier_fraction']:.1f}% iterations={d['iterations']} "
+            f"switches={d['switches']}")
+
+
+def _load(path: str):
+    from vtcm_jax.pointcloud import load_cloud
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        pts = load_cloud(path)
+    for w in caught:  # one line per warning, not Python's two-line format
+        sys.stderr.write(f"vtcm: warning: {w.message}\n")
+    return pts
+
+
+def run(args) -> int:
+    if (args.file is None) == (args.batch is None):
+        raise InputError("fit-shape: give exactly one of FILE or --batch DIR")
+    kw = dict(outlier_ratio=args.outlier_ratio, pose=args.pose,
+              table={"auto": "auto", "on": True, "off": False}[args.table])
+    from vtcm_jax import shape
+
+    shape._check_options(args.outlier_ratio, args.pose, kw["table"])  # fail before loading
+    if args.file is not None:
+        pts = _load(args.file)
+        d = shape.fit_to_dict(shape.fit_superquadric(pts, **kw))
+        print(json.dumps({"file": args.file, **d}) if args.json else _summary(args.file, d))
+        return 0
+    return _run_batch(args.batch, kw, args.json)
+
+
+def _run_batch(folder: str, kw: dict, as_json: bool) -> int:
+    import jax
+    import numpy as np
+    from tqdm import tqdm
+
+    from vtcm_jax import pointcloud, shape
+
+    if not os.path.isdir(folder):
+        raise InputError(f"{folder}: not a directory")
+    names = sorted(n for n in os.listdir(folder)
+                   if not n.startswith(".") and pointcloud.is_cloud_file(os.path.join(folder, n)))
+    if not names:
+        raise InputError(f"{folder}: no point cloud files ({', '.join(pointcloud.CLOUD_SUFFIXES)})")
+    entries, clouds, slots = [], [], []
+    for n in tqdm(names, desc="loading clouds", unit="file", file=sys.stderr):
+        path = os.path.join(folder, n)
+        try:
+            clouds.append(_load(path))
+            slots.append(len(entries))
+            entries.append({"file": path})
+        except InputError as e:
+            msg = str(e).splitlines()[0]
+            tqdm.write(f"vtcm: error: {msg}", file=sys.stderr)  # keeps the bar intact
+            entries.append({"file": path, "error": msg})
+    if not clouds:
+        raise InputError(f"{folder}: none of the {len(names)} files is a valid point cloud")
+    pts, mask = pointcloud.pad_clouds(clouds)
+    fit = jax.tree.map(np.asarray, shape.fit_superquadrics(pts, mask, **kw))
+    for k, i in enumerate(slots):
+        entries[i].update(shape.fit_to_dict(jax.tree.map(lambda a, k=k: a[k], fit)))
+    if as_json:
+        print(json.dumps(entries, indent=1))
+    else:
+        for e in entries:
+            print(_summary(e["file"], e))
+    return 0
