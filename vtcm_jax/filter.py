@@ -84,7 +84,7 @@ def default_params(**overrides) -> FilterParams:
     p = dict(
         q_diag=jnp.array([2e-4**2, 2e-4**2, 2e-3**2], jnp.float32),
         sigma_vision=jnp.float32(0.5),
-        sigma_touch=jnp.float32(0.3),
+        sigma_touch=jnp.float32(0.5),
         delta=jnp.float32(0.99),
         m_min=jnp.float32(0.01),
     )

@@ -1,0 +1,67 @@
+"""The dual filter's models for one push interaction, and batched estimation over interactions.
+
+:class:`InteractionModel` packs what the process and observation models need for one push (the
+object's push parameters, the measured pusher path, the initial segmented cloud PC_0 and the
+observation camera). :func:`process` and :func:`observe` are the per-sigma-point models that
+:mod:`vtcm_jax.filter` vmaps over sigma points; :func:`estimate_batch` vmaps the whole filter
+over interactions in one jitted XLA program.
+
+Time indexing: the pusher is at ``pusher[k]`` at ``t_k = k dt``; filter step ``k`` moves the
+sigma poses from ``t_k`` to ``t_{k+1}`` and then observes ``[image(pose_{k+1}), force]``, where
+the force is the push model's for the contact at ``t_{k+1}`` (pose ``pose_{k+1}``, pusher
+``pusher[k+1]``).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+
+from vtcm_jax import filter as F
+from vtcm_jax import push as push_model
+from vtcm_jax import render as render_model
+from vtcm_jax.camera import Camera
+
+
+class InteractionModel(NamedTuple):
+    """Process/observation-model inputs of one interaction (array leaves; batch on axis 0)."""
+
+    push: push_model.PushParams  # object shape, friction moment, frictions
+    pusher: jax.Array  # [T+1, 2] measured pusher positions at t_0..t_T, world, m
+    pusher_vel: jax.Array  # [2] pusher velocity, world, m/s
+    dt: jax.Array  # [] control period, s
+    cloud: jax.Array  # [N, 3] initial segmented cloud PC_0, world, m
+    cloud_mask: jax.Array  # [N] bool, real points of a padded cloud
+    pose0: jax.Array  # [3] pose at which PC_0 was taken
+    camera: Camera  # observation camera
+
+
+def process(model: InteractionModel, pose, mass, k):
+    """Process model for one sigma point: quasi-static push step ``k`` (mass does not matter, A13)."""
+    return push_model.step(model.push, pose, mass, model.pusher[k], model.pusher_vel, model.dt).pose
+
+
+def observe(model: InteractionModel, pose, mass, k):
+    """Observation model for one sigma point after step ``k``: ``(image [H W], force [2])``."""
+    img = render_model.render_hard(model.camera, model.cloud, model.pose0, pose,
+                                   mask=model.cloud_mask)
+    force = push_model.step(model.push, pose, mass, model.pusher[k + 1], model.pusher_vel,
+                            model.dt).force
+    return img.reshape(-1), force
+
+
+def estimate(prior: F.Belief, obs: F.Observations, model: InteractionModel,
+             params: F.FilterParams, *, key, options: F.FilterOptions = F.FilterOptions()):
+    """Filter one interaction (jittable); see :func:`vtcm_jax.filter.run`."""
+    return F.run(prior, obs, model, params, key=key, process_fn=process, observe_fn=observe,
+                 options=options)
+
+
+def estimate_batch(prior: F.Belief, obs: F.Observations, model: InteractionModel,
+                   params: F.FilterParams, *, keys, options: F.FilterOptions = F.FilterOptions()):
+    """Filter a batch of interactions (leading axis of every argument but ``params``) in one
+    jitted call. A second call with new values of the same shapes does not recompile."""
+    return F.run_batch(prior, obs, model, params, keys=keys, process_fn=process,
+                       observe_fn=observe, options=options)
