@@ -1,0 +1,387 @@
+"""Object specifications for the simulated scenes: the built-in ``paper30`` set and JSON specs.
+
+An :class:`ObjectSpec` carries everything the scene and the analytic model need: the MuJoCo
+geom kind, its size, an optional convex mesh (object frame, centred at the COM), the ground-truth
+superquadric ``beta = (eps1, eps2, ax, ay, az)`` (semi-axes, m), mass (kg), table friction and
+the yaw inertia.
+
+JSON schema (``vtcm simulate --objects SPEC.json``)::
+
+    {"objects": [
+      {"name": "red_box",                       # str, unique, [A-Za-z0-9_.-]
+       "shape": {"type": "box", "half_extents": [ax, ay, az]},
+       "mass": 0.3,                             # kg, > 0
+       "friction": 0.3},                        # optional table friction, > 0 (default 0.3)
+      ...]}
+
+Shape types (lengths in m; ``ax >= ay`` is not required, the spec is used as given):
+
+* ``box``: ``half_extents [3]``;
+* ``cylinder``: ``radius``, ``half_height``;
+* ``ellipsoid``: ``semi_axes [3]``;
+* ``superquadric``: ``eps1``, ``eps2`` (in [0.1, 2]), ``semi_axes [3]`` -> convex mesh from
+  :func:`vtcm_jax.superquadric.to_mesh`;
+* ``prism``: ``sides`` (int >= 3), ``radius`` (circumradius), ``half_height``, optional
+  ``rotation`` (rad, yaw of the first vertex from +x) -> convex mesh;
+* ``mesh``: ``path`` to an STL/OBJ file (relative to the JSON file), optional ``scale``; the
+  convex hull is used, re-centred at its centre of mass with its lowest point at ``-az``.
+
+Every error names the field: ``objects[3].mass: must be > 0``.
+
+Ground-truth ``beta`` for non-superquadric shapes (used by the analytic push model and for
+evaluation): boxes get ``eps = 0.1`` (EPS_MIN, the nearest superquadric), cylinders
+``(0.1, 1)``, prisms and meshes the superellipse that best fits their footprint radius
+(least squares on a grid of ``eps2``) with ``eps1 = 0.1``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import re
+
+import numpy as np
+
+from vtcm_jax.errors import InputError
+
+MU_TABLE = 0.3
+_NAME = re.compile(r"^[A-Za-z0-9_.\-]+$")
+KINDS = ("box", "cylinder", "ellipsoid", "superquadric", "prism", "mesh")
+
+
+@dataclasses.dataclass(frozen=True)
+class ObjectSpec:
+    """One object. ``geom`` is the MuJoCo geom type of its body: box, cylinder, ellipsoid, mesh."""
+
+    name: str
+    kind: str  # the spec's shape type
+    geom: str  # MuJoCo geom type
+    size: tuple  # MuJoCo geom size (half sizes; for a mesh: unused, ())
+    beta: tuple  # ground-truth superquadric (eps1, eps2, ax, ay, az)
+    mass: float  # kg
+    friction: float = MU_TABLE  # table-object friction
+    vertices: np.ndarray | None = None  # [V, 3] convex mesh vertices, object frame (mesh only)
+    footprint: np.ndarray | None = None  # [P, 2] polygon of the z = 0 footprint (mesh only)
+    mesh_key: str = ""  # identical meshes share one compiled program
+
+    @property
+    def inertia(self) -> np.ndarray:
+        """Principal moments of inertia ``[3]`` (kg m^2) for a uniform solid."""
+        m = self.mass
+        if self.geom == "box":
+            a, b, c = (2 * s for s in self.size)
+            return m / 12 * np.array([b * b + c * c, a * a + c * c, a * a + b * b])
+        if self.geom == "cylinder":
+            r, h = self.size[0], 2 * self.size[1]
+            return m * np.array([(3 * r * r + h * h) / 12, (3 * r * r + h * h) / 12, r * r / 2])
+        if self.geom == "ellipsoid":
+            a, b, c = self.size
+            return m / 5 * np.array([b * b + c * c, a * a + c * c, a * a + b * b])
+        import trimesh
+
+        hull = trimesh.Trimesh(self.vertices).convex_hull
+        I = hull.moment_inertia * (m / hull.volume)  # trimesh uses unit density
+        return np.maximum(np.diag(I), 1e-9)
+
+    @property
+    def group_key(self) -> tuple:
+        """Objects with the same key share one compiled MJX program (sizes and masses are data)."""
+        return (self.geom, self.mesh_key)
+
+
+# ----------------------------------------------------------------------------- geometry helpers
+def _fit_superellipse(poly_radius, phi) -> tuple[float, float, float]:
+    """Best ``(eps2, ax, ay)`` for a star-shaped footprint radius ``rho(phi)`` (least squares)."""
+    best = (1e9, 1.0, 0.0, 0.0)
+    ext_x = np.max(np.abs(poly_radius * np.cos(phi)))
+    ext_y = np.max(np.abs(poly_radius * np.sin(phi)))
+    for e2 in np.linspace(0.1, 2.0, 96):
+        for ry in np.linspace(0.8, 1.2, 21):  # aspect around the extents
+            ax, ay = 1.0, ry * ext_y / ext_x
+            base = (np.abs(np.cos(phi) / ax) ** (2 / e2) + np.abs(np.sin(phi) / ay) ** (2 / e2)) ** (
+                -e2 / 2)
+            s = np.dot(base, poly_radius) / np.dot(base, base)  # closed-form scale
+            err = np.sum((s * base - poly_radius) ** 2)
+            if err < best[0]:
+                best = (err, e2, s * ax, s * ay)
+    return best[1], best[2], best[3]
+
+
+def _polygon_radius(poly, phi):
+    """Boundary radius of a convex polygon (centred at 0) along the angles ``phi``."""
+    d = np.stack([np.cos(phi), np.sin(phi)], -1)
+    r = np.full(phi.shape, np.inf)
+    n = len(poly)
+    for k in range(n):  # few edges, host-side
+        a, b = poly[k], poly[(k + 1) % n]
+        e = b - a
+        den = d[:, 0] * (-e[1]) - d[:, 1] * (-e[0])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = (a[0] * (-e[1]) - a[1] * (-e[0])) / den
+            s = (d[:, 0] * a[1] - d[:, 1] * a[0]) / den
+        ok = (np.abs(den) > 1e-12) & (t > 0) & (s >= -1e-9) & (s <= 1 + 1e-9)
+        r = np.where(ok, np.minimum(r, t), r)
+    return r
+
+
+def _cross2(a, b):
+    return a[0] * b[1] - a[1] * b[0]
+
+
+def _hull2d(p: np.ndarray) -> np.ndarray:
+    """Counter-clockwise convex hull of 2-D points (Andrew's monotone chain)."""
+    p = np.unique(np.round(p, 9), axis=0)
+
+    def half(pts):
+        h = []
+        for q in pts:
+            while len(h) >= 2 and _cross2(h[-1] - h[-2], q - h[-2]) <= 0:
+                h.pop()
+            h.append(q)
+        return h[:-1]
+
+    return np.array(half(p) + half(p[::-1]))
+
+
+def _from_vertices(name, kind, verts, mass, friction, key) -> ObjectSpec:
+    """Mesh object: centre the convex hull at its COM, footprint = hull section at the COM."""
+    import trimesh
+
+    hull = trimesh.Trimesh(np.asarray(verts, dtype=np.float64)).convex_hull
+    v = np.asarray(hull.vertices) - hull.center_mass
+    sec = hull.section(plane_origin=hull.center_mass, plane_normal=[0, 0, 1])
+    if sec is None:
+        raise InputError(f"{name}: mesh has no cross-section at its centre of mass")
+    pts = np.asarray(sec.vertices)[:, :2] - hull.center_mass[:2]
+    fp = _hull2d(pts)
+    phi = np.linspace(0, 2 * np.pi, 360, endpoint=False)
+    e2, ax, ay = _fit_superellipse(_polygon_radius(fp, phi), phi)
+    az_half = 0.5 * (v[:, 2].max() - v[:, 2].min())
+    return ObjectSpec(name, kind, "mesh", (), (0.1, float(e2), float(ax), float(ay), az_half),
+                      float(mass), float(friction), v.astype(np.float32), fp.astype(np.float32),
+                      key)
+
+
+def prism_vertices(sides: int, radius: float, half_height: float, rotation: float = 0.0):
+    """Vertices ``[2 sides, 3]`` of a regular prism centred at 0."""
+    a = rotation + 2 * np.pi * np.arange(sides) / sides
+    ring = np.stack([radius * np.cos(a), radius * np.sin(a)], -1)
+    return np.concatenate([np.c_[ring, np.full(sides, -half_height)],
+                           np.c_[ring, np.full(sides, half_height)]])
+
+
+def sq_vertices(beta, n_eta: int = 12, n_omega: int = 24) -> np.ndarray:
+    """Vertices of a modest superquadric mesh (MJX convex collision cost grows with the count)."""
+    from vtcm_jax.superquadric import to_mesh
+
+    return np.asarray(to_mesh(beta, n_eta=n_eta, n_omega=n_omega).vertices)
+
+
+# ----------------------------------------------------------------------------- constructors
+def box(name, half_extents, mass, friction=MU_TABLE) -> ObjectSpec:
+    a = tuple(float(x) for x in half_extents)
+    return ObjectSpec(name, "box", "box", a, (0.1, 0.1) + a, float(mass), float(friction))
+
+
+def cylinder(name, radius, half_height, mass, friction=MU_TABLE) -> ObjectSpec:
+    r, h = float(radius), float(half_height)
+    return ObjectSpec(name, "cylinder", "cylinder", (r, h), (0.1, 1.0, r, r, h), float(mass),
+                      float(friction))
+
+
+def ellipsoid(name, semi_axes, mass, friction=MU_TABLE) -> ObjectSpec:
+    a = tuple(float(x) for x in semi_axes)
+    return ObjectSpec(name, "ellipsoid", "ellipsoid", a, (1.0, 1.0) + a, float(mass),
+                      float(friction))
+
+
+def superquadric(name, eps1, eps2, semi_axes, mass, friction=MU_TABLE) -> ObjectSpec:
+    beta = (float(eps1), float(eps2)) + tuple(float(x) for x in semi_axes)
+    v = sq_vertices(beta)
+    # meshes of one (eps1, eps2) differ by an axis scaling, but MJX keys programs by mesh id:
+    # only identical meshes share a program
+    key = "sq:" + ",".join(f"{b:.5f}" for b in beta)
+    spec = _from_vertices(name, "superquadric", v, mass, friction, key)
+    return dataclasses.replace(spec, beta=beta)
+
+
+def prism(name, sides, radius, half_height, mass, friction=MU_TABLE, rotation=0.0) -> ObjectSpec:
+    v = prism_vertices(int(sides), float(radius), float(half_height), float(rotation))
+    key = f"prism:{int(sides)},{radius:.5f},{half_height:.5f},{rotation:.5f}"
+    spec = _from_vertices(name, "prism", v, mass, friction, key)
+    b = spec.beta
+    return dataclasses.replace(spec, beta=(b[0], b[1], b[2], b[3], float(half_height)))
+
+
+# ----------------------------------------------------------------------------- the paper's set
+def paper30() -> list[ObjectSpec]:
+    """30 objects standing in for the paper's set (Sec. IV): 20 configurable shapes with masses
+    0.07 to 1.0 kg, similar shapes carrying different masses, and 10 everyday objects
+    approximated by primitives or superquadrics (sizes and masses of typical items).
+
+    Every object satisfies ``mu az < min footprint half-width`` so that a push at the centre
+    height cannot tip it."""
+    s = [
+        box("cube_light", (0.03, 0.03, 0.03), 0.15),
+        box("cube_heavy", (0.03, 0.03, 0.03), 0.62),
+        box("cuboid_long", (0.06, 0.03, 0.03), 0.30),
+        box("cuboid_flat", (0.05, 0.04, 0.02), 0.80),
+        box("cuboid_tall", (0.035, 0.03, 0.05), 0.45),
+        cylinder("cyl_light", 0.03, 0.04, 0.12),
+        cylinder("cyl_heavy", 0.03, 0.04, 0.70),
+        cylinder("cyl_wide", 0.05, 0.025, 0.50),
+        cylinder("cyl_tall", 0.03, 0.06, 0.25),
+        ellipsoid("ellipsoid_light", (0.05, 0.035, 0.03), 0.20),
+        ellipsoid("ellipsoid_heavy", (0.05, 0.035, 0.03), 0.90),
+        ellipsoid("ball", (0.04, 0.04, 0.04), 0.35),
+        prism("hex_light", 6, 0.035, 0.03, 0.18),
+        prism("hex_heavy", 6, 0.035, 0.03, 0.75),
+        prism("octagon", 8, 0.04, 0.025, 0.40),
+        prism("diamond", 4, 0.045, 0.03, 0.55),
+        superquadric("rounded_box_light", 0.5, 0.5, (0.045, 0.035, 0.03), 0.30),
+        superquadric("rounded_box_heavy", 0.5, 0.5, (0.045, 0.035, 0.03), 1.00),
+        superquadric("barrel", 0.5, 1.0, (0.035, 0.035, 0.04), 0.07),
+        superquadric("pillow", 1.5, 0.3, (0.05, 0.04, 0.025), 0.65),
+        # everyday objects (approximations)
+        cylinder("mug", 0.04, 0.05, 0.35),
+        superquadric("bottle", 0.3, 1.0, (0.035, 0.035, 0.09), 0.55),
+        cylinder("soda_can", 0.033, 0.061, 0.37),
+        box("book", (0.1, 0.075, 0.015), 0.60),
+        box("cereal_box", (0.1, 0.07, 0.03), 0.37),
+        ellipsoid("apple", (0.038, 0.038, 0.035), 0.16),
+        superquadric("soap_bar", 0.4, 0.4, (0.045, 0.03, 0.015), 0.12),
+        cylinder("tuna_can", 0.043, 0.02, 0.18),
+        box("sponge", (0.05, 0.035, 0.02), 0.05),
+        superquadric("jam_jar", 0.3, 1.0, (0.04, 0.04, 0.05), 0.80),
+    ]
+    return s
+
+
+# ----------------------------------------------------------------------------- JSON specs
+def _num(d, key, where, *, positive=True, length=None):
+    if key not in d:
+        raise InputError(f"{where}.{key}: missing")
+    v = d[key]
+    try:
+        a = np.asarray(v, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{where}.{key}: not a number") from None
+    if length is None and a.ndim != 0:
+        raise InputError(f"{where}.{key}: expected a number, got {v!r}")
+    if length is not None and a.shape != (length,):
+        raise InputError(f"{where}.{key}: expected a list of {length} numbers, got {v!r}")
+    if not np.all(np.isfinite(a)):
+        raise InputError(f"{where}.{key}: must be finite")
+    if positive and np.any(a <= 0):
+        raise InputError(f"{where}.{key}: must be > 0")
+    return a.tolist() if length is not None else float(a)
+
+
+def parse_spec(data, base_dir: str = ".") -> list[ObjectSpec]:
+    """Objects from a parsed JSON spec (schema in the module docstring). Raises InputError."""
+    if not isinstance(data, dict) or not isinstance(data.get("objects"), list):
+        raise InputError("objects: the spec must be a JSON object with a list 'objects'")
+    if not data["objects"]:
+        raise InputError("objects: empty list")
+    out, names = [], set()
+    for i, o in enumerate(data["objects"]):
+        w = f"objects[{i}]"
+        if not isinstance(o, dict):
+            raise InputError(f"{w}: expected a JSON object")
+        name = o.get("name")
+        if not isinstance(name, str) or not _NAME.match(name):
+            raise InputError(f"{w}.name: missing or not a simple name ([A-Za-z0-9_.-]+)")
+        if name in names:
+            raise InputError(f"{w}.name: duplicate name {name!r}")
+        names.add(name)
+        mass = _num(o, "mass", w)
+        fr = _num(o, "friction", w) if "friction" in o else MU_TABLE
+        sh = o.get("shape")
+        ws = f"{w}.shape"
+        if not isinstance(sh, dict):
+            raise InputError(f"{ws}: missing or not a JSON object")
+        t = sh.get("type")
+        if t not in KINDS:
+            raise InputError(f"{ws}.type: unknown type {t!r} (expected one of {', '.join(KINDS)})")
+        if t == "box":
+            spec = box(name, _num(sh, "half_extents", ws, length=3), mass, fr)
+        elif t == "cylinder":
+            spec = cylinder(name, _num(sh, "radius", ws), _num(sh, "half_height", ws), mass, fr)
+        elif t == "ellipsoid":
+            spec = ellipsoid(name, _num(sh, "semi_axes", ws, length=3), mass, fr)
+        elif t == "superquadric":
+            e1, e2 = _num(sh, "eps1", ws), _num(sh, "eps2", ws)
+            for k, e in (("eps1", e1), ("eps2", e2)):
+                if not 0.1 <= e <= 2.0:
+                    raise InputError(f"{ws}.{k}: must be in [0.1, 2], got {e}")
+            spec = superquadric(name, e1, e2, _num(sh, "semi_axes", ws, length=3), mass, fr)
+        elif t == "prism":
+            n = sh.get("sides")
+            if not isinstance(n, int) or n < 3:
+                raise InputError(f"{ws}.sides: must be an integer >= 3")
+            rot = _num(sh, "rotation", ws, positive=False) if "rotation" in sh else 0.0
+            spec = prism(name, n, _num(sh, "radius", ws), _num(sh, "half_height", ws), mass, fr,
+                         rot)
+        else:  # mesh
+            p = sh.get("path")
+            if not isinstance(p, str):
+                raise InputError(f"{ws}.path: missing")
+            full = p if os.path.isabs(p) else os.path.join(base_dir, p)
+            if not os.path.isfile(full):
+                raise InputError(f"{ws}.path: file not found: {full}")
+            scale = _num(sh, "scale", ws) if "scale" in sh else 1.0
+            spec = mesh_from_file(name, full, mass, fr, scale=scale, where=f"{ws}.path")
+        out.append(spec)
+    return out
+
+
+def mesh_from_file(name, path, mass, friction=MU_TABLE, *, scale=1.0, where="path"):
+    """Mesh object from an STL/OBJ file (its convex hull)."""
+    import trimesh
+
+    try:
+        m = trimesh.load(path, force="mesh")
+    except Exception as e:  # trimesh raises many types for bad files
+        raise InputError(f"{where}: cannot read mesh {path} ({type(e).__name__})") from None
+    if not isinstance(m, trimesh.Trimesh) or len(m.vertices) < 4:
+        raise InputError(f"{where}: {path} holds no 3-D mesh")
+    v = np.asarray(m.vertices) * scale
+    with open(path, "rb") as f:
+        import hashlib
+
+        key = "file:" + hashlib.sha1(f.read()).hexdigest()[:16] + f":{scale}"
+    return _from_vertices(name, "mesh", v, mass, friction, key)
+
+
+def load_objects(arg: str) -> list[ObjectSpec]:
+    """``paper30`` or a path to a JSON spec."""
+    if arg == "paper30":
+        return paper30()
+    if not os.path.isfile(arg):
+        raise InputError(f"--objects: no such file {arg!r} (use 'paper30' or a JSON spec)")
+    try:
+        with open(arg) as f:
+            data = json.load(f)
+    except json.JSONDecodeError as e:
+        raise InputError(f"--objects: {arg} is not valid JSON (line {e.lineno})") from None
+    return parse_spec(data, os.path.dirname(os.path.abspath(arg)))
+
+
+def footprint_polygon(spec: ObjectSpec, n: int = 96) -> np.ndarray:
+    """The true z = 0 footprint boundary ``[P, 2]`` (counter-clockwise), object frame."""
+    if spec.geom == "mesh":
+        return np.asarray(spec.footprint, dtype=np.float64)
+    phi = 2 * np.pi * np.arange(n) / n
+    if spec.geom == "box":
+        a, b = spec.size[0], spec.size[1]
+        return np.array([[a, b], [-a, b], [-a, -b], [a, -b]], dtype=np.float64)
+    a, b = (spec.size[0], spec.size[0]) if spec.geom == "cylinder" else spec.size[:2]
+    return np.stack([a * np.cos(phi), b * np.sin(phi)], -1)
+
+
+def mean_distance(poly: np.ndarray, n: int = 200) -> float:
+    """Mean distance from the origin over a star-shaped polygon's area (uniform pressure c), m."""
+    phi = np.linspace(0, 2 * np.pi, 4 * n, endpoint=False)
+    rho = _polygon_radius(poly, phi)
+    return float(2.0 / 3.0 * np.sum(rho**3) / np.sum(rho**2))

@@ -1,0 +1,303 @@
+"""Batched MJX pushes and MuJoCo ray-cast images.
+
+One :class:`SimGroup` per object *type* (same MuJoCo geom types and mesh): every object's scene
+is compiled and put on the device with ``mjx.put_model``, and the model leaves that differ
+between objects (``body_mass``, ``body_inertia``, ``geom_size``, ``geom_pos`` of the supports,
+``geom_rbound``, ``geom_friction``, ...) are stacked into arrays ``[n_objects, ...]``; the rest
+is shared. A batch element picks its object by index, so objects of one type share one
+compiled program (sizes and masses are data).
+
+Per batch element (written for one, vmapped): the object starts at ``pose0`` resting on its
+supports, the pusher (mocap) is placed so that the front of its sphere is at
+``contact_point`` at the object's centre height, and moves as ``contact_point + direction *
+speed * t``. Each 0.1 s control step runs ``n_sub`` physics steps; the pad force sensor is
+averaged over them (force of the pusher on the object, world frame, during the step).
+
+Images come from MuJoCo itself, ray casting with :func:`mujoco.mjx.ray` through the pixel
+centres of a :class:`vtcm_jax.camera.Camera` (no GL needed): camera-frame depth ``Z`` is
+encoded as ``(z_far - Z) / (z_far - z_near)`` clipped to [0, 1] where the ray's first hit is
+the object's shape geom, background 0 for any other hit (table, pusher) or none (A15, depth
+option). Initial views give world points of the object (the first hits on its shape geom).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vtcm_jax import camera as cam_mod
+from vtcm_jax.sim import scene
+from vtcm_jax.sim.objects import ObjectSpec
+
+DT = 0.1  # s, control / sensor period
+
+
+class PushBatch(NamedTuple):
+    """Inputs of a batch of pushes (leading axis B on every field)."""
+
+    obj: jax.Array  # [B] int, object index within the group
+    pose0: jax.Array  # [B, 3] initial (x, y, theta), m and rad
+    contact: jax.Array  # [B, 2] contact point on the footprint boundary, world, m
+    direction: jax.Array  # [B, 2] unit push direction, world
+    speed: jax.Array  # [B] m/s
+
+
+class PushResult(NamedTuple):
+    poses: jax.Array  # [B, T+1, 3] object pose after each control step (poses[0]: start)
+    forces: jax.Array  # [B, T, 2] mean force of the pusher on the object during step k, N
+    pusher: jax.Array  # [B, T+1, 3] pusher sphere centre, world, m
+    qpos: jax.Array  # [B, T+1, 7] joints: object (x, y, z - h, theta), pad (x, y, spin)
+
+
+class SimGroup:
+    """Objects sharing one compiled MJX program. Build with :func:`make_group`."""
+
+    def __init__(self, specs, mjms, treedef, const_leaves, stacked, varying):
+        self.specs = list(specs)
+        self.mjm = mjms[0]
+        self.mjms = mjms
+        self.treedef = treedef
+        self.const_leaves = const_leaves
+        self.stacked = stacked  # tuple of [n_obj, ...] arrays
+        self.varying = varying  # leaf indices that vary
+        self.height = jnp.asarray([scene.bottom_height(s) for s in specs], jnp.float32)
+        import mujoco
+
+        self.shape_geom = mujoco.mj_name2id(self.mjm, mujoco.mjtObj.mjOBJ_GEOM, "shape")
+        self.spin_joint = mujoco.mj_name2id(self.mjm, mujoco.mjtObj.mjOBJ_JOINT, "spin")
+
+    def model(self, leaves):
+        """The MJX model of one object from its varying leaves (a tuple, one object's slice)."""
+        full = list(self.const_leaves)
+        for i, v in zip(self.varying, leaves):
+            full[i] = v
+        return jax.tree_util.tree_unflatten(self.treedef, full)
+
+    def take(self, obj):
+        """Varying leaves of object(s) ``obj`` (index array or scalar)."""
+        return tuple(x[obj] for x in self.stacked)
+
+
+def make_group(specs: list[ObjectSpec]) -> SimGroup:
+    """Compile every object's scene and stack the model fields that differ (see module doc)."""
+    from mujoco import mjx
+
+    keys = {s.group_key for s in specs}
+    if len(keys) != 1:
+        raise ValueError(f"objects of different types in one group: {sorted(keys)}")
+    mjms = [scene.build_model(s) for s in specs]
+    models = [mjx.put_model(m) for m in mjms]
+    # a NumPy copy of geom_rbound kept for height-field collisions only (there are none here);
+    # it is static metadata, so make it identical across the group
+    ref = models[0]._impl.geom_rbound_hfield
+    models = [m.replace(_impl=m._impl.replace(geom_rbound_hfield=ref)) for m in models]
+    flat = [jax.tree_util.tree_flatten(m) for m in models]
+    treedef = flat[0][1]
+    for _, td in flat[1:]:
+        if td != treedef:
+            raise ValueError("objects of one group compile to different model structures")
+    leaves0 = flat[0][0]
+    const, stacked, varying = list(leaves0), [], []
+    for i, leaf in enumerate(leaves0):
+        vals = [f[0][i] for f in flat]
+        if all(np.array_equal(np.asarray(v), np.asarray(leaf)) for v in vals[1:]):
+            continue
+        if not isinstance(leaf, jax.Array):
+            raise ValueError(f"static model field {i} differs between objects of one group")
+        varying.append(i)
+        stacked.append(jnp.stack(vals))
+    return SimGroup(specs, mjms, treedef, const, tuple(stacked), tuple(varying))
+
+
+def group_objects(specs: list[ObjectSpec]) -> list[tuple[list[int], SimGroup]]:
+    """Partition ``specs`` by type: ``[(indices into specs, SimGroup), ...]``."""
+    by = {}
+    for i, s in enumerate(specs):
+        by.setdefault(s.group_key, []).append(i)
+    return [(idx, make_group([specs[i] for i in idx])) for idx in by.values()]
+
+
+# ----------------------------------------------------------------------------- one push
+def _initial_data(group: SimGroup, m, pose0, pusher_xy):
+    from mujoco import mjx
+
+    d = mjx.make_data(m)
+    qpos = jnp.concatenate([pose0[:2], jnp.zeros(1), pose0[2:3], pusher_xy, jnp.zeros(1)])
+    return d.replace(qpos=qpos, ctrl=pusher_xy)
+
+
+def push_one(group: SimGroup, leaves, height, pose0, contact, direction, speed, *,
+             steps: int, n_sub: int, settle: int = 10):
+    """Simulate one push. Returns ``(poses [T+1,3], forces [T,2], pusher [T+1,3], qpos [T+1,7])``.
+
+    The pad's front point follows ``contact + direction * speed * t`` (its centre is
+    ``PUSHER_RADIUS`` behind it); the servo target carries the feed-forward ``KV v / KP`` so the
+    pad does not lag. Before the push the object settles for ``settle`` physics steps with the
+    pad just touching. ``forces[k]`` is the mean servo force over the physics steps of control
+    step k.
+    """
+    from mujoco import mjx
+
+    m = group.model(leaves)
+    # the pad spins freely about the horizontal axis across the push (see scene docstring)
+    axis = jnp.stack([-direction[1], direction[0], 0.0])
+    m = m.replace(jnt_axis=m.jnt_axis.at[group.spin_joint].set(axis))
+    h = m.opt.timestep
+    start = contact - scene.PUSHER_RADIUS * direction
+    vel = direction * speed
+    lead = vel * (scene.KV / scene.KP)
+    d = _initial_data(group, m, pose0, start)
+
+    def settle_body(d, _):
+        return mjx.step(m, d), None
+
+    d, _ = jax.lax.scan(settle_body, d, None, length=settle)
+
+    def sub(carry, j):
+        d, acc, k = carry
+        t = (k * n_sub + j + 1) * h  # target at the end of this physics step
+        d = mjx.step(m, d.replace(ctrl=start + vel * t + lead))
+        return (d, acc + d.actuator_force[:2], k), None
+
+    def control(d, k):
+        (d, acc, _), _ = jax.lax.scan(sub, (d, jnp.zeros(2), k), jnp.arange(n_sub))
+        return d, (d.qpos, acc / n_sub)
+
+    q0 = d.qpos
+    d, (qs, fs) = jax.lax.scan(control, d, jnp.arange(steps))
+    qpos = jnp.concatenate([q0[None], qs])
+    poses = qpos[:, jnp.array([0, 1, 3])]  # the hinge angle is the continuous yaw
+    pusher = jnp.concatenate([qpos[:, 4:6], jnp.full((steps + 1, 1), height)], -1)
+    return poses, fs, pusher, qpos
+
+
+@functools.partial(jax.jit, static_argnames=("group", "steps", "n_sub"))
+def _push_batch(group, stacked, heights, batch: PushBatch, *, steps, n_sub):
+    leaves = tuple(x[batch.obj] for x in stacked)
+    f = lambda lv, hh, p, c, dd, s: push_one(group, lv, hh, p, c, dd, s, steps=steps,
+                                              n_sub=n_sub)
+    out = jax.vmap(f)(leaves, heights[batch.obj], batch.pose0, batch.contact, batch.direction,
+                      batch.speed)
+    return PushResult(*out)
+
+
+def push_batch(group: SimGroup, batch: PushBatch, *, duration: float = 5.0,
+               dt: float = DT) -> PushResult:
+    """Simulate a batch of pushes of the group's objects (vmapped, one compiled program)."""
+    steps = int(round(duration / dt))
+    n_sub = int(round(dt / float(group.mjm.opt.timestep)))
+    return _push_batch(group, group.stacked, group.height, batch, steps=steps, n_sub=n_sub)
+
+
+# SimGroup is hashed by identity for jit's static argument
+SimGroup.__hash__ = object.__hash__
+
+
+# ----------------------------------------------------------------------------- images
+def _kinematics(group: SimGroup, leaves, qpos):
+    from mujoco import mjx
+
+    m = group.model(leaves)
+    d = mjx.make_data(m)
+    return m, mjx.kinematics(m, d.replace(qpos=qpos))
+
+
+def depth_image(group: SimGroup, leaves, qpos, cam: cam_mod.Camera):
+    """Camera-frame depth ``Z [H, W]`` of the object (m; 0 where the first hit is not the
+    object's shape geom)."""
+    from mujoco import mjx
+
+    m, d = _kinematics(group, leaves, qpos)
+    rays = cam_mod.pixel_rays(cam).reshape(-1, 3)
+    origin = cam.position
+    dist, gid = jax.vmap(lambda v: mjx.ray(m, d, origin, v, geomgroup=scene.RAY_GROUPS))(rays)
+    axis = cam.R_cw[2]  # optical axis in the world
+    Z = dist * (rays @ axis)
+    hit = (gid == group.shape_geom) & (dist > 0)
+    return jnp.where(hit, Z, 0.0).reshape(cam.height, cam.width)
+
+
+def encode_depth(Z, cam: cam_mod.Camera):
+    """Observation encoding (A15 depth option): ``(z_far - Z)/(z_far - z_near)`` in [0, 1]."""
+    v = jnp.clip((cam.z_far - Z) / (cam.z_far - cam.z_near), 0.0, 1.0)
+    return jnp.where(Z > 0, v, 0.0)
+
+
+@functools.partial(jax.jit, static_argnames=("group",))
+def _observations(group, stacked, obj, qpos, cam):
+    leaves = tuple(x[obj] for x in stacked)
+
+    def one(lv, q, c):
+        return jax.vmap(lambda qq: encode_depth(depth_image(group, lv, qq, c), c))(q)
+
+    return jax.vmap(one)(leaves, qpos, cam)
+
+
+def observations(group: SimGroup, obj, result: PushResult, cams: cam_mod.Camera,
+                 *, key=None, sigma_depth: float = 0.0):
+    """Observation images ``[B, T, H, W]`` at steps 1..T (``cams`` batched over B).
+
+    Optional depth noise (m, Gaussian on object pixels; needs ``key``) is added before encoding.
+    """
+    imgs = _observations(group, group.stacked, obj, result.qpos[:, 1:], cams)
+    if sigma_depth > 0:
+        if key is None:
+            raise ValueError("sigma_depth > 0 needs a PRNG key")
+        z_range = cams.z_far - cams.z_near
+        noise = sigma_depth / z_range[:, None, None, None] * jax.random.normal(key, imgs.shape)
+        imgs = jnp.where(imgs > 0, jnp.clip(imgs - noise, 0.0, 1.0), 0.0)
+    return imgs
+
+
+@functools.partial(jax.jit, static_argnames=("group",))
+def _views(group, stacked, obj, qpos, cams):
+    leaves = tuple(x[obj] for x in stacked)
+
+    def one(lv, q, cs):  # cs: Camera batched over the 3 views
+        return jax.vmap(lambda c: depth_image(group, lv, q, c))(cs)
+
+    return jax.vmap(one)(leaves, qpos, cams)
+
+
+def initial_views(group: SimGroup, obj, qpos0, cams: cam_mod.Camera):
+    """Depth images ``[B, V, H, W]`` (m, 0 off the object) of the initial views; ``qpos0
+    [B, 7]`` (e.g. ``PushResult.qpos[:, 0]``), ``cams`` batched ``[B, V]``."""
+    return _views(group, group.stacked, obj, qpos0, cams)
+
+
+def views_to_cloud(depths, cams: list[cam_mod.Camera], *, n_points: int = 2000, key=None,
+                   sigma_depth: float = 0.0) -> np.ndarray:
+    """Fuse one interaction's initial views ``[V, H, W]`` into a world point cloud ``[N, 3]``.
+
+    Object pixels are back-projected (:func:`vtcm_jax.camera.backproject_depth`); if there are
+    more than ``n_points`` the cloud is subsampled uniformly at random (``key``). Optional
+    Gaussian depth noise (m) also uses ``key``. Host-side (output size varies).
+    """
+    pts = []
+    if key is not None:
+        k_noise, k_sub = jax.random.split(key)
+    for v, c in enumerate(cams):  # three views, host-side
+        Z = jnp.asarray(depths[v])
+        if sigma_depth > 0:
+            if key is None:
+                raise ValueError("sigma_depth > 0 needs a PRNG key")
+            Z = jnp.where(Z > 0, Z + sigma_depth * jax.random.normal(
+                jax.random.fold_in(k_noise, v), Z.shape), 0.0)
+        p, ok = cam_mod.backproject_depth(c, Z)
+        pts.append(np.asarray(p)[np.asarray(ok)])
+    cloud = np.concatenate(pts)
+    if len(cloud) > n_points:
+        if key is None:
+            raise ValueError("subsampling the cloud needs a PRNG key")
+        idx = jax.random.choice(k_sub, len(cloud), (n_points,), replace=False)
+        cloud = cloud[np.sort(np.asarray(idx))]
+    return cloud.astype(np.float32)
+
+
+def stack_cameras(cams: list[cam_mod.Camera]) -> cam_mod.Camera:
+    """Stack Cameras of one image size into one batched Camera (leading axis)."""
+    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *cams)

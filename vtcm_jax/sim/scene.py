@@ -1,0 +1,179 @@
+"""MJCF scene of one push: table, one object on support spheres, a kinematic pusher finger.
+
+The scene (built as MJCF text and compiled with ``mujoco.MjModel.from_xml_string``):
+
+* ``table``: plane at z = 0, friction ``mu`` (priority 1);
+* ``object``: a body with joints x, y, z (slides) and yaw (hinge), ``qpos = (x, y, z - h,
+  theta)``, with an explicit inertial (mass, principal inertia) and
+
+  - the shape geom (group 0) that the finger and the cameras see; it collides with the finger
+    only (contype/conaffinity 2), never with the table;
+  - ``N_SUPPORT`` small support spheres (group 3, invisible to the cameras) at the object's
+    bottom, spread over the z = 0 footprint, the only geoms that touch the table (bit 1).
+    MuJoCo would support a flat face on a handful of contact points whose friction moment
+    differs from uniform pressure; the spheres make the pressure nearly uniform over the
+    footprint (METHOD.md A14 default). They sit on equal-area cells of the footprint (two rings
+    of equal-area sectors) and are scaled radially so that their mean distance from the centre
+    equals the uniform-pressure ``c`` of the true footprint (so ``tau_max / f_max`` matches
+    :func:`vtcm_jax.superquadric.friction_moment_ratio` within 2 % for the paper30 set);
+
+* ``pusher``: the finger pad, a sphere of radius ``PUSHER_RADIUS`` at the object's centre
+  height, friction ``mu_r`` (priority 2), on slide joints x, y driven by stiff position servos
+  (``KP``, ``KV``, with a velocity feed-forward so that it tracks ``contact + direction speed t``
+  without lag) and a free ``spin`` hinge about the horizontal axis across the push direction
+  (set per push). The tactile reading is the servo force ``actuator_force`` (world x, y): the
+  pad moves at constant velocity, so it equals the force of the pad on the object
+  (pusher-on-object, world frame, A16 default).
+
+  The free spin makes the pad a vertical roller: it transmits normal and lateral friction
+  (``mu_r``) but no vertical friction. With a rigid pad, MuJoCo's soft contacts press the
+  sliding object down through vertical friction at the finger (0.8 N on a 0.62 kg cube, 13 %
+  more table friction), which neither the real finger nor the planar model does. (A mocap pad
+  would avoid the servo, but its welded children do not follow it in MJX 3.17 kinematics and it
+  has the same vertical-friction problem.)
+
+Why no roll and pitch: the pusher acts at the centre height and the table friction at z = 0, a
+couple of ``mu m g h`` that tilts a free body and shifts the pressure to its front. The
+quasi-static planar model (METHOD.md Sec. 4) ignores tipping; without roll/pitch joints the
+couple is taken by the joints and the support pressure stays uniform (equal normal forces on
+the spheres, checked in tests).
+
+Effective pair frictions: MuJoCo mixes frictions with ``max`` unless the geoms' priorities
+differ, in which case the higher-priority geom's friction is used. Priorities: support spheres 2
+(friction = the object's table friction, default 0.3), table 1, pad 2 (``mu_r`` = 0.5), shape
+geom 0. Hence table-object = the object's ``friction`` and finger-object = ``mu_r``. Contacts
+use ``condim 3`` and the elliptic cone (isotropic Coulomb friction, as in the analytic model).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from vtcm_jax.sim.objects import ObjectSpec, footprint_polygon, mean_distance
+
+TIMESTEP = 0.005  # s; 20 physics steps per 0.1 s control step
+N_SUPPORT = 16
+SUPPORT_RADIUS = 0.002  # m
+PUSHER_RADIUS = 0.005  # m
+PAD_MASS = 0.5  # kg; with KP: natural frequency 200 rad/s, stable at TIMESTEP (implicitfast)
+KP = 20000.0  # N/m, pusher position servo
+KV = 200.0  # N s/m, critical damping 2 sqrt(KP PAD_MASS)
+MU_R = 0.5
+GROUP_SHAPE, GROUP_TABLE, GROUP_PUSHER, GROUP_SUPPORT = 0, 1, 2, 3
+RAY_GROUPS = (1, 1, 1, 0, 0, 0)  # what the cameras see: shape, table, pusher (not the supports)
+
+
+def support_points(spec: ObjectSpec, n: int = N_SUPPORT) -> np.ndarray:
+    """Support-sphere centres ``[n, 2]`` in the object frame (see module docstring).
+
+    Two rings (inner n/2 - staggered by half a sector, outer n/2) of equal-area sectors of the
+    star-shaped footprint; each point sits at the mean radius of its annulus, then all are scaled
+    so that their mean distance equals the footprint's uniform-pressure ``c``.
+    """
+    poly = footprint_polygon(spec)
+    from vtcm_jax.sim.objects import _polygon_radius
+
+    k = n // 2
+    phi = np.linspace(0, 2 * np.pi, 4096, endpoint=False)
+    rho = _polygon_radius(poly, phi)
+    cdf = np.concatenate([[0.0], np.cumsum(rho**2)])
+    cdf /= cdf[-1]
+    grid = np.concatenate([phi, [2 * np.pi]])
+    pts = []
+    for ring, (s0, s1, off) in enumerate([(0.0, np.sqrt(0.5), 0.0), (np.sqrt(0.5), 1.0, 0.5)]):
+        s = 2.0 / 3.0 * (s1**3 - s0**3) / (s1**2 - s0**2)  # area-mean radius of the annulus
+        q = (np.arange(k) + 0.5 + off) / k % 1.0
+        ang = np.interp(q, cdf, grid)
+        r = s * _polygon_radius(poly, ang)
+        pts.append(np.stack([r * np.cos(ang), r * np.sin(ang)], -1))
+    p = np.concatenate(pts)
+    p -= p.mean(0)  # centre of pressure at the COM
+    c_target = mean_distance(poly)
+    return p * (c_target / np.mean(np.linalg.norm(p, axis=1)))
+
+
+def bottom_height(spec: ObjectSpec) -> float:
+    """Height of the object's centre (= COM) above the table when it rests on it, m."""
+    if spec.geom == "mesh":
+        return float(-np.min(spec.vertices[:, 2]))
+    return float(spec.size[2] if spec.geom in ("box", "ellipsoid") else spec.size[1])
+
+
+def _f(v) -> str:
+    return " ".join(f"{float(x):.9g}" for x in np.ravel(v))
+
+
+def _mj_camera(name, cam) -> str:
+    """A MuJoCo camera equivalent to a vtcm Camera (MuJoCo looks along -z with y up)."""
+    R = np.asarray(cam.R_cw, dtype=np.float64)
+    pos = -R.T @ np.asarray(cam.t_cw, dtype=np.float64)
+    K = np.asarray(cam.K, dtype=np.float64)
+    fovy = np.degrees(2 * np.arctan(cam.height / (2 * K[1, 1])))
+    return (f'<camera name="{name}" pos="{_f(pos)}" xyaxes="{_f(R[0])} {_f(-R[1])}" '
+            f'fovy="{fovy:.6g}"/>')
+
+
+def scene_xml(spec: ObjectSpec, *, mu_r: float = MU_R, timestep: float = TIMESTEP) -> str:
+    """MJCF text of the scene for one object at the origin (pose and pusher set at run time)."""
+    from vtcm_jax import camera
+
+    h = bottom_height(spec)
+    inertia = spec.inertia
+    # a material, so that mjx.ray can index mat_rgba (it fails on an empty table in 3.17)
+    asset, shape = '<material name="plain" rgba="1 1 1 1"/>', ""
+    common = (f'group="{GROUP_SHAPE}" contype="2" conaffinity="2" condim="3" priority="0" '
+              f'friction="{spec.friction:.6g} 0.005 0.0001" rgba="0.8 0.3 0.2 1"')
+    if spec.geom == "mesh":
+        asset += f'<mesh name="shape" vertex="{_f(spec.vertices)}"/>'
+        shape = f'<geom name="shape" type="mesh" mesh="shape" {common}/>'
+    else:
+        shape = f'<geom name="shape" type="{spec.geom}" size="{_f(spec.size)}" {common}/>'
+    sup = "\n".join(
+        f'<geom name="support{i}" type="sphere" size="{SUPPORT_RADIUS}" '
+        f'pos="{_f([p[0], p[1], -h + SUPPORT_RADIUS])}" group="{GROUP_SUPPORT}" contype="1" '
+        f'conaffinity="1" condim="3" priority="2" friction="{spec.friction:.6g} 0.005 0.0001" '
+        f'rgba="0.2 0.2 0.2 1"/>'
+        for i, p in enumerate(support_points(spec)))
+    cams = [_mj_camera(f"view{i}", c) for i, c in enumerate(camera.initial_view_cameras())]
+    cams.append(_mj_camera("observation", camera.observation_camera()))
+    return f"""<mujoco model="vtcm_push">
+  <compiler angle="radian"/>
+  <option timestep="{timestep}" cone="elliptic" integrator="implicitfast" gravity="0 0 -9.81"/>
+  <asset>{asset}</asset>
+  <worldbody>
+    <geom name="table" type="plane" size="1 1 0.01" group="{GROUP_TABLE}" contype="1"
+          conaffinity="1" condim="3" priority="1" friction="{spec.friction:.6g} 0.005 0.0001"
+          rgba="0.6 0.6 0.6 1"/>
+    {chr(10).join(cams)}
+    <body name="object" pos="0 0 {h + SUPPORT_RADIUS * 0:.9g}">
+      <joint name="x" type="slide" axis="1 0 0"/>
+      <joint name="y" type="slide" axis="0 1 0"/>
+      <joint name="z" type="slide" axis="0 0 1"/>
+      <joint name="yaw" type="hinge" axis="0 0 1"/>
+      <inertial pos="0 0 0" mass="{spec.mass:.9g}" diaginertia="{_f(inertia)}"/>
+      {shape}
+      {sup}
+    </body>
+    <body name="pusher" pos="0 0 {h:.9g}" gravcomp="1">
+      <joint name="px" type="slide" axis="1 0 0"/>
+      <joint name="py" type="slide" axis="0 1 0"/>
+      <joint name="spin" type="hinge" axis="0 1 0"/>
+      <inertial pos="0 0 0" mass="{PAD_MASS}" diaginertia="1e-7 1e-7 1e-7"/>
+      <geom name="pad" type="sphere" size="{PUSHER_RADIUS}" group="{GROUP_PUSHER}" contype="2"
+            conaffinity="2" condim="3" priority="2" friction="{mu_r:.6g} 0.005 0.0001"
+            rgba="0.2 0.4 0.9 1"/>
+    </body>
+  </worldbody>
+  <actuator>
+    <position name="ax" joint="px" kp="{KP}" kv="{KV}"/>
+    <position name="ay" joint="py" kp="{KP}" kv="{KV}"/>
+  </actuator>
+</mujoco>
+"""
+
+
+def build_model(spec: ObjectSpec, **kw):
+    """Compiled ``mujoco.MjModel`` of the scene for ``spec``."""
+    import mujoco
+
+    return mujoco.MjModel.from_xml_string(scene_xml(spec, **kw))
