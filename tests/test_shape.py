@@ -1,0 +1,112 @@
+"""vtcm_jax.shape (batched EMS): accuracy on generated partial clouds from the three initial views,
+batched == per-cloud, no recompilation within a capacity bucket, bad inputs."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+
+import shapegen
+from vtcm_jax import shape
+from vtcm_jax.errors import InputError
+
+N_SHAPES = 40
+
+
+@pytest.fixture(scope="module")
+def dataset():
+    return shapegen.make_dataset(N_SHAPES, seed=20240611)
+
+
+@pytest.fixture(scope="module")
+def batched(dataset):
+    _, clouds = dataset
+    return jax.tree.map(np.asarray, shape.fit_superquadrics(clouds, None))
+
+
+def test_accuracy_on_partial_views(dataset, batched):
+    """Three views from above, ~2,000 points, 0.5-2 mm noise, 0-30 % outliers, eps in
+    [0.15, 1.85], semi-axes 2-10 cm, random yaw, on the table; ONE batched call."""
+    shapes, _ = dataset
+    rel = []
+    for i, s in enumerate(shapes):  # evaluation on the host
+        d = shapegen.surface_distance(s["beta"], s["rotation"], s["translation"], batched.beta[i],
+                                      batched.rotation[i], batched.translation[i], n=8000, seed=i)
+        rel.append(d / np.linalg.norm(s["beta"][2:]))
+    rel = np.asarray(rel)
+    print(f"\nsurface distance / size over {N_SHAPES} shapes: median {100 * np.median(rel):.3f} %, "
+          f"max {100 * rel.max():.3f} % (shape {int(rel.argmax())})")
+    assert np.median(rel) <= 0.002
+    assert rel.max() <= 0.05
+    # the fit reports sensible diagnostics
+    assert np.all(batched.scale[:, 0] >= batched.scale[:, 1])
+    np.testing.assert_allclose(batched.rotation[:, 2], [[0, 0, 1]] * N_SHAPES, atol=1e-6)
+    out = np.array([s["outlier_frac"] for s in shapes])
+    assert np.corrcoef(out, 1 - batched.inlier_fraction)[0, 1] > 0.8
+    # EMS's sigma^2 = sum p d^2 / (3 sum p) is a third of the normal-direction variance: it tracks
+    # the depth noise, it does not equal it
+    noise = np.array([s["noise"] for s in shapes])
+    assert np.corrcoef(noise, np.sqrt(batched.sigma2))[0, 1] > 0.8
+
+
+def test_batched_equals_per_cloud_and_no_recompile(dataset, batched):
+    _, clouds = dataset
+    singles = [shape.fit_superquadric(clouds[i]) for i in (0, 1)]
+    n_compiled = shape._fit_batch._cache_size()
+    # a different cloud of another size in the same capacity bucket reuses the program
+    jax.block_until_ready(shape.fit_superquadric(clouds[2][:1900]))
+    assert shape._fit_batch._cache_size() == n_compiled
+    for i, f in enumerate(singles):
+        np.testing.assert_allclose(f.beta, batched.beta[i], rtol=2e-3, atol=1e-5)
+        np.testing.assert_allclose(f.translation, batched.translation[i], atol=2e-5)
+        np.testing.assert_allclose(f.rotation, batched.rotation[i], atol=2e-3)
+        assert int(f.iterations) == int(batched.iterations[i])
+
+
+def test_padding_mask_is_ignored(dataset, batched):
+    """Padded rows (even garbage ones) under mask False do not change the fit."""
+    _, clouds = dataset
+    pts = np.concatenate([clouds[:2], np.full((2, 48, 3), 5.0)], axis=1)  # capacity stays 2048
+    mask = np.zeros(pts.shape[:2], bool)
+    mask[:, :2000] = True
+    f = shape.fit_superquadrics(pts, mask)
+    np.testing.assert_allclose(f.beta, batched.beta[:2], rtol=2e-3, atol=1e-5)
+
+
+@pytest.mark.parametrize("points, match", [
+    (np.zeros((0, 3)), "empty"), (np.ones((5, 3)), "need at least 10"),
+    (np.full((30, 3), np.nan), "finite"), (np.zeros((30, 2)), "N x 3"),
+    (np.c_[np.random.default_rng(0).normal(size=(30, 2)), np.zeros(30)], "plane"),
+    (np.linspace(0, 1, 30)[:, None] * np.ones(3), "line"),
+])
+def test_bad_clouds_raise(points, match):
+    with pytest.raises(InputError, match=match):
+        shape.fit_superquadric(points)
+
+
+def test_bad_options_and_batches_raise(dataset):
+    _, clouds = dataset
+    with pytest.raises(InputError, match="outlier_ratio"):
+        shape.fit_superquadric(clouds[0], outlier_ratio=1.5)
+    with pytest.raises(InputError, match="pose"):
+        shape.fit_superquadric(clouds[0], pose="4dof")
+    mask = np.ones(clouds[:2].shape[:2], bool)
+    mask[1, 5:] = False
+    with pytest.raises(InputError, match="cloud 1 has 5 valid points"):
+        shape.fit_superquadrics(clouds[:2], mask)
+    bad = clouds[:2].copy()
+    bad[0, 3] = np.nan
+    with pytest.raises(InputError, match="cloud 0 has NaN"):
+        shape.fit_superquadrics(bad)
+    with pytest.raises(InputError, match="BxNx3"):
+        shape.fit_superquadrics(clouds[0])
+
+
+def test_nan_rows_are_dropped_with_a_warning(dataset, batched):
+    _, clouds = dataset
+    pts = clouds[3].copy()
+    pts[:7] = np.nan
+    with pytest.warns(UserWarning, match="dropped 7"):
+        f = shape.fit_superquadric(pts)
+    np.testing.assert_allclose(f.scale, batched.scale[3], rtol=0.02)
