@@ -22,8 +22,8 @@ Two renderers, both written for one pose and vmapped over sigma points / interac
 * :func:`render_soft`, softmax splatting (Niklaus & Liu 2020): each point spreads over a
   ``(2 radius + 1)^2`` pixel window with a Gaussian (width ``sigma_px``, truncated to be
   continuous at the window's edge) or bilinear kernel,
-  weighted by ``exp(-beta_z (Z_k - Z_ref(q)))`` with ``Z_ref(q)`` the nearest depth reaching
-  pixel q (a stop-gradient scatter-min, for numerical range only; it cancels in the ratio),
+  weighted by ``exp(-beta_z (Z_k - Z_ref(q)))`` with ``Z_ref(q)`` the nearest depth with a
+  non-zero kernel at pixel q (a stop-gradient scatter-min, for numerical range only; it cancels in the ratio),
   ``I = sum w g / (sum w + eps)``, ``alpha = 1 - prod(1 - o kernel)``,
   ``out = alpha I + (1 - alpha) b`` with ``b = 0``. Differentiable in pose, cloud and
   :class:`SoftParams`; large ``beta_z`` approaches the z-buffer.
@@ -182,11 +182,13 @@ def render_soft(cam: Camera, points, pose0, pose, params: SoftParams, *, mask=No
     pix = jnp.where(inside, ii.astype(jnp.int32) * W + jj.astype(jnp.int32), H * W).reshape(-1)
     k = jnp.where(inside, k, 0.0)
 
-    # per-pixel reference depth: nearest point reaching the pixel (keeps exp() in range)
+    # per-pixel reference depth: nearest point with k > 0 at the pixel (keeps exp() in range; a
+    # point entering a window with k = 0 must not move it, or the image would jump)
     Zk = jnp.broadcast_to(Z[:, None], k.shape)
-    zref = jnp.full(H * W + 1, jnp.inf).at[pix].min(jnp.where(inside, Zk, jnp.inf).reshape(-1))
+    reach = k > 0.0
+    zref = jnp.full(H * W + 1, jnp.inf).at[pix].min(jnp.where(reach, Zk, jnp.inf).reshape(-1))
     zref = jax.lax.stop_gradient(zref)
-    dz = jnp.where(inside, Zk - zref[pix].reshape(k.shape), 0.0)
+    dz = jnp.where(reach, Zk - zref[pix].reshape(k.shape), 0.0)
     w = k * jnp.exp(-params.beta_z * dz)
     den = jnp.zeros(H * W + 1).at[pix].add(w.reshape(-1))
     num = jnp.zeros(H * W + 1).at[pix].add((w * val[:, None]).reshape(-1))
