@@ -75,7 +75,8 @@ def test_hard_matches_numpy_zbuffer_pixel_for_pixel(encoding, rng):
 
 
 def test_dropped_points_leave_background():
-    pts = jnp.array([[0.0, 0.0, 0.9], [0.0, 0.0, 0.03], [5.0, 0.0, 0.03]])  # behind, masked, outside
+    # behind the near plane, masked, outside the image
+    pts = jnp.array([[0.0, 0.0, 0.9], [0.0, 0.0, 0.03], [5.0, 0.0, 0.03]])
     # first point: above the camera (eye at z = 0.53, looking down), so Z <= z_near
     img = hard(CAM, pts, jnp.zeros(3), jnp.zeros(3), mask=jnp.array([True, False, True]))
     np.testing.assert_array_equal(np.asarray(img), 0.0)
@@ -139,7 +140,8 @@ def test_soft_matches_dense_numpy_splatting(rng):
     pose = jnp.array([0.01, -0.01, 0.4])
     prm = render.soft_params(sigma_px=0.7, beta_z=150.0, opacity=0.85)
     img = np.asarray(soft(CAM, pts, jnp.zeros(3), pose, prm, radius=2))
-    u, v, Z = (np.asarray(a, np.float64) for a in render.camera_points(CAM, pts, jnp.zeros(3), pose))
+    uvz = render.camera_points(CAM, pts, jnp.zeros(3), pose)
+    u, v, Z = (np.asarray(a, np.float64) for a in uvz)
     enc = np.clip((float(CAM.z_far) - Z) / (float(CAM.z_far) - float(CAM.z_near)), 0, 1)
     ref = _soft_dense_numpy(u, v, Z, enc, 0.7, 150.0, 0.85, 2)
     assert (ref > 0.01).sum() > 100

@@ -23,7 +23,8 @@ Two renderers, both written for one pose and vmapped over sigma points / interac
   ``(2 radius + 1)^2`` pixel window with a Gaussian (width ``sigma_px``, truncated to be
   continuous at the window's edge) or bilinear kernel,
   weighted by ``exp(-beta_z (Z_k - Z_ref(q)))`` with ``Z_ref(q)`` the nearest depth with a
-  non-zero kernel at pixel q (a stop-gradient scatter-min, for numerical range only; it cancels in the ratio),
+  non-zero kernel at pixel q (a stop-gradient scatter-min, for numerical range only; it
+  cancels in the ratio),
   ``I = sum w g / (sum w + eps)``, ``alpha = 1 - prod(1 - o kernel)``,
   ``out = alpha I + (1 - alpha) b`` with ``b = 0``. Differentiable in pose, cloud and
   :class:`SoftParams`; large ``beta_z`` approaches the z-buffer.
