@@ -1,0 +1,80 @@
+"""``vtcm simulate``: push objects in MuJoCo MJX and log one HDF5 file per interaction."""
+
+from __future__ import annotations
+
+import argparse
+import os
+
+from vtcm_jax.errors import InputError
+
+_HELP = """\
+Simulate quasi-static pushes in MuJoCo MJX (table, object on support spheres, finger pad with a
+force reading, ray-cast depth images) and write one HDF5 file per interaction,
+DIR/<object>-<k>.h5 (schema: vtcm_jax.logs; read back with vtcm_jax.logs.read_interaction).
+
+--objects: 'paper30' (the built-in 30-object set) or a JSON spec:
+  {"objects": [{"name": "box1", "shape": {"type": "box", "half_extents": [0.03, 0.02, 0.02]},
+                "mass": 0.3, "friction": 0.3}, ...]}
+  shape types: box (half_extents), cylinder (radius, half_height), ellipsoid (semi_axes),
+  superquadric (eps1, eps2, semi_axes), prism (sides, radius, half_height), mesh (path to an
+  STL/OBJ, optional scale). Lengths in m, mass in kg.
+
+Pushes: the object starts at the table centre with a seeded random yaw; each push starts on the
+footprint boundary and is aimed at (or within 15 deg of) the centre; speed 0.025 m/s, 5 s, force
+and images every 0.1 s. Objects of one type share a compiled program; the first batch of each
+type compiles (minutes on a CPU).
+"""
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("simulate", help="simulate pushes in MJX and log them (HDF5)",
+                              description=_HELP,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--objects", required=True, metavar="paper30|SPEC.json")
+    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--seed", type=int, default=0, help="seed of the push choice (default 0)")
+    p.add_argument("--pushes", type=int, default=1, metavar="K", help="pushes per object")
+    p.add_argument("--duration", type=float, default=5.0, help="push duration, s (default 5)")
+    p.add_argument("--batch", type=int, default=32, help="pushes per MJX batch (default 32)")
+    p.add_argument("--force-noise", type=float, default=0.0, metavar="N",
+                   help="std of Gaussian force noise, N (default 0)")
+    p.add_argument("--depth-noise", type=float, default=0.0, metavar="M",
+                   help="std of Gaussian depth noise, m (default 0)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    if args.pushes < 1:
+        raise InputError("--pushes: must be >= 1")
+    if args.batch < 1:
+        raise InputError("--batch: must be >= 1")
+    if not args.duration > 0 or args.duration > 60:
+        raise InputError("--duration: must be in (0, 60] s")
+    for flag, v in (("--force-noise", args.force_noise), ("--depth-noise", args.depth_noise)):
+        if not v >= 0:
+            raise InputError(f"{flag}: must be >= 0")
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        raise InputError(f"--out: {args.out} exists and is not a folder")
+
+    from vtcm_jax.sim.objects import load_objects
+
+    specs = load_objects(args.objects)
+    import jax
+    from tqdm import tqdm
+
+    from vtcm_jax.logs import write_interaction
+    from vtcm_jax.sim.dataset import choose_pushes, run_pushes
+
+    os.makedirs(args.out, exist_ok=True)
+    pushes = choose_pushes(specs, args.pushes, seed=args.seed)
+    bar = tqdm(total=len(pushes), unit="push", desc="simulate")
+    n = 0
+    for p, inter in run_pushes(specs, pushes, duration=args.duration,
+                               batch=min(args.batch, len(pushes)),
+                               key=jax.random.key(args.seed), sigma_force=args.force_noise,
+                               sigma_depth=args.depth_noise, progress=bar.update):
+        write_interaction(os.path.join(args.out, f"{inter.name}-{p.k}.h5"), inter)
+        n += 1
+    bar.close()
+    print(f"wrote {n} interactions to {args.out}")
+    return 0

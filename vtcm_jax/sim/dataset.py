@@ -1,0 +1,144 @@
+"""Simulated interactions: choose pushes, run them in MJX (batched per object type), render the
+views and package :class:`vtcm_jax.logs.Interaction` records.
+
+Pushes (the paper's push affordance, on the true footprint): the object starts at the table
+centre ``(0, 0)`` with a seeded random yaw; push k of K contacts the footprint boundary at the
+stratified polar angle ``phi_k = 2 pi (k + u_k) / K`` (object frame) and is directed at the
+centre, turned by ``delta_k ~ U(-max_offset, max_offset)`` ("through or near the centre").
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vtcm_jax import camera as cam_mod
+from vtcm_jax.sim import rollout, scene
+from vtcm_jax.sim.objects import ObjectSpec, _polygon_radius, footprint_polygon
+
+
+class Push(NamedTuple):
+    obj: int  # index into the spec list
+    k: int  # push number for this object
+    pose0: np.ndarray  # [3]
+    contact: np.ndarray  # [2] world
+    direction: np.ndarray  # [2] world, unit
+
+
+def boundary_push(spec: ObjectSpec, pose0, phi: float, offset: float = 0.0):
+    """Contact on the true footprint boundary at object-frame angle ``phi`` and the direction to
+    the centre turned by ``offset`` (rad); world frame. Returns ``(contact [2], direction [2])``."""
+    poly = footprint_polygon(spec)
+    r = float(_polygon_radius(poly, np.array([phi]))[0])
+    c = np.array([np.cos(pose0[2]), np.sin(pose0[2])])
+    R = np.array([[c[0], -c[1]], [c[1], c[0]]])
+    p_obj = r * np.array([np.cos(phi), np.sin(phi)])
+    contact = np.asarray(pose0[:2]) + R @ p_obj
+    a = phi + np.pi + offset
+    direction = R @ np.array([np.cos(a), np.sin(a)])
+    return contact, direction
+
+
+def choose_pushes(specs, pushes_per_object: int, *, seed: int,
+                  max_offset: float = np.deg2rad(15.0)) -> list[Push]:
+    """Seeded pushes for every object (see module docstring)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i, s in enumerate(specs):
+        yaw = rng.uniform(-np.pi, np.pi)
+        pose0 = np.array([0.0, 0.0, yaw])
+        for k in range(pushes_per_object):
+            phi = 2 * np.pi * (k + rng.uniform()) / pushes_per_object
+            c, d = boundary_push(s, pose0, phi, rng.uniform(-max_offset, max_offset))
+            out.append(Push(i, k, pose0, c, d))
+    return out
+
+
+def _pad(a, n):
+    """Pad the leading axis to ``n`` by repeating the last row (fixed batch shapes)."""
+    a = np.asarray(a)
+    if len(a) == n:
+        return a
+    return np.concatenate([a, np.repeat(a[-1:], n - len(a), axis=0)])
+
+
+def run_pushes(specs, pushes: list[Push], *, duration=5.0, dt=rollout.DT, speed=0.025,
+               batch: int = 32, images: bool = True, key=None, sigma_force=0.0,
+               sigma_depth=0.0, n_points=2000, progress=None):
+    """Run ``pushes`` and yield ``(push, Interaction)`` one by one.
+
+    Pushes are grouped by object type and run in fixed-size batches of ``batch`` (the last one
+    padded), so each type compiles once. ``key`` is needed for noise and cloud subsampling.
+    ``progress(n)`` is called after each batch with the number of finished pushes.
+    """
+    from vtcm_jax.logs import CAMERA_NAMES, CameraRecord, Interaction
+
+    if key is None:
+        key = jax.random.key(0) if (sigma_force == 0 and sigma_depth == 0) else None
+    if key is None:
+        raise ValueError("sensor noise needs a PRNG key")
+    groups = rollout.group_objects(specs)
+    for gi, (idx, group) in enumerate(groups):
+        local = {g: j for j, g in enumerate(idx)}
+        mine = [p for p in pushes if p.obj in local]
+        for b0 in range(0, len(mine), batch):
+            chunk = mine[b0:b0 + batch]
+            n = len(chunk)
+            pb = rollout.PushBatch(
+                obj=jnp.asarray(_pad([local[p.obj] for p in chunk], batch), jnp.int32),
+                pose0=jnp.asarray(_pad([p.pose0 for p in chunk], batch), jnp.float32),
+                contact=jnp.asarray(_pad([p.contact for p in chunk], batch), jnp.float32),
+                direction=jnp.asarray(_pad([p.direction for p in chunk], batch), jnp.float32),
+                speed=jnp.full((batch,), speed, jnp.float32))
+            res = rollout.push_batch(group, pb, duration=duration, dt=dt)
+            key, k_f, k_i, k_v = jax.random.split(key, 4)
+            forces = res.forces
+            if sigma_force > 0:
+                forces = forces + sigma_force * jax.random.normal(k_f, forces.shape)
+            obs_cams = [cam_mod.observation_camera(tuple(np.asarray(p.pose0[:2])))
+                        for p in chunk]
+            view_cams = [cam_mod.initial_view_cameras(tuple(np.asarray(p.pose0[:2])))
+                         for p in chunk]
+            T = res.forces.shape[1]
+            if images:
+                oc = rollout.stack_cameras(_pad_list(obs_cams, batch))
+                imgs = rollout.observations(group, pb.obj, res, oc, key=k_i,
+                                            sigma_depth=sigma_depth)
+                vc = rollout.stack_cameras([rollout.stack_cameras(v)
+                                            for v in _pad_list(view_cams, batch)])
+                depth = rollout.initial_views(group, pb.obj, res.qpos[:, 0], vc)
+                imgs, depth = np.asarray(imgs), np.asarray(depth)
+            res_np = jax.tree_util.tree_map(np.asarray, res)
+            forces = np.asarray(forces)
+            for j, p in enumerate(chunk):
+                spec = specs[p.obj]
+                oc_j = obs_cams[j]
+                if images:
+                    cloud = rollout.views_to_cloud(depth[j], view_cams[j], n_points=n_points,
+                                                   key=jax.random.fold_in(k_v, j),
+                                                   sigma_depth=sigma_depth)
+                    img_j, dep_j = imgs[j], depth[j]
+                else:
+                    img_j = np.zeros((T, oc_j.height, oc_j.width), np.float32)
+                    vh, vw = view_cams[j][0].height, view_cams[j][0].width
+                    dep_j, cloud = np.zeros((3, vh, vw), np.float32), np.zeros((0, 3))
+                cams = dict(zip(CAMERA_NAMES, [CameraRecord.from_camera(c)
+                                                for c in (*view_cams[j], oc_j)]))
+                inter = Interaction(
+                    name=spec.name, mass=spec.mass, friction=spec.friction, mu_r=scene.MU_R,
+                    beta=np.asarray(spec.beta, np.float32), poses=res_np.poses[j], cameras=cams,
+                    view_depth=dep_j, cloud=cloud, contact=np.asarray(p.contact, np.float32),
+                    direction=np.asarray(p.direction, np.float32), speed=float(speed),
+                    duration=float(duration), dt=float(dt), images=img_j, forces=forces[j],
+                    time=((np.arange(T) + 1) * dt).astype(np.float32),
+                    pusher=res_np.pusher[j])
+                yield p, inter
+            if progress is not None:
+                progress(n)
+
+
+def _pad_list(xs, n):
+    return list(xs) + [xs[-1]] * (n - len(xs))
