@@ -1,0 +1,98 @@
+"""``vtcm fit-shape``: single file, --batch with a bad file inside, and bad inputs (exit 2, one
+stderr line)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import shapegen
+
+from vtcm_jax.cli import main
+
+FIELDS = {"eps1", "eps2", "scale", "rotation", "translation", "sigma2", "inlier_fraction",
+          "iterations", "switches"}
+
+
+@pytest.fixture(scope="module")
+def clouds(tmp_path_factory):
+    d = tmp_path_factory.mktemp("clouds")
+    shapes, pts = shapegen.make_dataset(2, seed=7, n_points=1000)
+    np.save(d / "a.npy", pts[0])
+    np.savetxt(d / "b.xyz", pts[1])
+    return d, shapes, pts
+
+
+def _check_fit(entry, s):
+    assert FIELDS <= set(entry)
+    R, t, a = np.array(entry["rotation"]), np.array(entry["translation"]), np.array(entry["scale"])
+    assert R.shape == (3, 3) and a[0] >= a[1]
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-5)
+    np.testing.assert_allclose(t, s["translation"], atol=3e-3)
+    np.testing.assert_allclose(a[2], s["beta"][4], rtol=0.05)
+    np.testing.assert_allclose(np.sort(a[:2]), np.sort(s["beta"][2:4]), rtol=0.05)
+
+
+def test_single_file_json_and_summary(clouds, capsys):
+    d, shapes, _ = clouds
+    assert main(["fit-shape", str(d / "a.npy"), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["file"] == str(d / "a.npy")
+    _check_fit(out, shapes[0])
+    assert main(["fit-shape", str(d / "a.npy")]) == 0
+    text = capsys.readouterr().out
+    assert "eps1=" in text and "scale=" in text and " m " in text
+
+
+def test_batch_survives_a_bad_file(clouds, tmp_path, capsys):
+    d, shapes, pts = clouds
+    for name in ("a.npy", "b.xyz"):
+        (tmp_path / name).write_bytes((d / name).read_bytes())
+    (tmp_path / "c_bad.txt").write_text("not a cloud\n")
+    (tmp_path / "notes.md").write_text("ignored: not a cloud suffix\n")
+    assert main(["fit-shape", "--batch", str(tmp_path), "--json"]) == 0
+    cap = capsys.readouterr()
+    entries = json.loads(cap.out)
+    assert [e["file"].split("/")[-1] for e in entries] == ["a.npy", "b.xyz", "c_bad.txt"]
+    _check_fit(entries[0], shapes[0])
+    _check_fit(entries[1], shapes[1])
+    assert "c_bad.txt" in entries[2]["error"] and "eps1" not in entries[2]
+    assert "vtcm: error:" in cap.err and "c_bad.txt" in cap.err
+
+
+def _write(path, arr):
+    if isinstance(arr, str):
+        path.write_text(arr)
+    else:
+        np.savetxt(path, arr)
+    return str(path)
+
+
+@pytest.mark.parametrize("case", ["missing", "empty", "few", "nan", "plane", "line", "text",
+                                  "ratio", "both", "neither", "nodir"])
+def test_bad_inputs_exit_2_with_one_line(case, tmp_path, capsys, clouds):
+    d, _, _ = clouds
+    rng = np.random.default_rng(0)
+    args = {
+        "missing": lambda: [str(tmp_path / "nope.npy")],
+        "empty": lambda: [_write(tmp_path / "e.xyz", "")],
+        "few": lambda: [_write(tmp_path / "f.xyz", rng.normal(size=(5, 3)))],
+        "nan": lambda: [_write(tmp_path / "n.xyz", np.full((20, 3), np.nan))],
+        "plane": lambda: [_write(tmp_path / "p.xyz", np.c_[rng.normal(size=(50, 2)), np.zeros(50)])],
+        "line": lambda: [_write(tmp_path / "l.xyz", np.linspace(0, 1, 50)[:, None] * [1, 2, 3])],
+        "text": lambda: [_write(tmp_path / "t.ply", "hello")],
+        "ratio": lambda: [str(d / "a.npy"), "--outlier-ratio", "1.2"],
+        "both": lambda: [str(d / "a.npy"), "--batch", str(d)],
+        "neither": lambda: [],
+        "nodir": lambda: ["--batch", str(tmp_path / "nodir")],
+    }[case]()
+    capsys.readouterr()
+    assert main(["fit-shape", *args]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("vtcm: error:"), err
+    want = {"missing": "no such file", "empty": "empty", "few": "need at least 10",
+            "nan": "finite", "plane": "plane", "line": "line", "text": "t.ply",
+            "ratio": "outlier_ratio", "both": "exactly one", "neither": "exactly one",
+            "nodir": "not a directory"}[case]
+    assert want in err, err
