@@ -237,7 +237,7 @@ def paper30() -> list[ObjectSpec]:
         ellipsoid("ball", (0.04, 0.04, 0.04), 0.35),
         prism("hex_light", 6, 0.035, 0.03, 0.18),
         prism("hex_heavy", 6, 0.035, 0.03, 0.75),
-        prism("octagon", 8, 0.04, 0.025, 0.40),
+        prism("octagon", 8, 0.04, 0.025, 0.40, rotation=np.pi / 8),
         prism("diamond", 4, 0.045, 0.03, 0.55),
         superquadric("rounded_box_light", 0.5, 0.5, (0.045, 0.035, 0.03), 0.30),
         superquadric("rounded_box_heavy", 0.5, 0.5, (0.045, 0.035, 0.03), 1.00),

@@ -113,12 +113,28 @@ def make_group(specs: list[ObjectSpec]) -> SimGroup:
     return SimGroup(specs, mjms, treedef, const, tuple(stacked), tuple(varying))
 
 
+_GROUPS: dict = {}  # identical spec lists reuse one SimGroup, hence one compiled program
+
+
+def _spec_key(s: ObjectSpec) -> tuple:
+    return (s.name, s.geom, s.size, s.beta, s.mass, s.friction, s.mesh_key)
+
+
 def group_objects(specs: list[ObjectSpec]) -> list[tuple[list[int], SimGroup]]:
-    """Partition ``specs`` by type: ``[(indices into specs, SimGroup), ...]``."""
+    """Partition ``specs`` by type: ``[(indices into specs, SimGroup), ...]``.
+
+    Groups are cached by their specs, so calling again with equal specs reuses the compiled
+    programs."""
     by = {}
     for i, s in enumerate(specs):
         by.setdefault(s.group_key, []).append(i)
-    return [(idx, make_group([specs[i] for i in idx])) for idx in by.values()]
+    out = []
+    for idx in by.values():
+        key = tuple(_spec_key(specs[i]) for i in idx)
+        if key not in _GROUPS:
+            _GROUPS[key] = make_group([specs[i] for i in idx])
+        out.append((idx, _GROUPS[key]))
+    return out
 
 
 # ----------------------------------------------------------------------------- one push

@@ -1,0 +1,70 @@
+"""Simulated 5 s MJX pushes per second (physics only, and with the 50 observation images).
+
+One object type (boxes of paper30, sizes and masses as data) so that a batch is one compiled
+program; batch elements cycle through the boxes and push through the centre.
+
+    python benchmarks/bench_sim.py [--sizes 1,30,1000] [--duration 5] [--no-images] [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from harness import Bench  # noqa: E402
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="1,30,1000", help="batch sizes (default 1,30,1000)")
+    ap.add_argument("--duration", type=float, default=5.0, help="push duration, s")
+    ap.add_argument("--no-images", action="store_true", help="physics only")
+    ap.add_argument("--quick", action="store_true", help="sizes 1,4 and 1 s pushes")
+    a = ap.parse_args(argv)
+    sizes = [1, 4] if a.quick else [int(s) for s in a.sizes.split(",")]
+    duration = 1.0 if a.quick else a.duration
+
+    import jax
+    import jax.numpy as jnp
+
+    from vtcm_jax import camera
+    from vtcm_jax.sim import rollout
+    from vtcm_jax.sim.dataset import boundary_push
+    from vtcm_jax.sim.objects import paper30
+
+    specs = [s for s in paper30() if s.geom == "box"]
+    group = rollout.make_group(specs)
+    steps = int(round(duration / rollout.DT))
+    n_sub = int(round(rollout.DT / float(group.mjm.opt.timestep)))
+    bench = Bench("bench_sim")
+    for B in sizes:
+        obj = np.arange(B) % len(specs)
+        cd = [boundary_push(specs[i], np.zeros(3), -np.pi / 2) for i in obj]
+        pb = rollout.PushBatch(jnp.asarray(obj, jnp.int32), jnp.zeros((B, 3), jnp.float32),
+                               jnp.asarray(np.stack([c for c, _ in cd]), jnp.float32),
+                               jnp.asarray(np.stack([d for _, d in cd]), jnp.float32),
+                               jnp.full((B,), 0.025, jnp.float32))
+        phys = lambda stacked, heights, pb: rollout._push_batch(group, stacked, heights, pb,
+                                                                steps=steps, n_sub=n_sub)
+        c_s, r_s = bench.time_jax(phys, group.stacked, group.height, pb, repeats=3)
+        row = dict(batch=B, duration_s=duration, physics_steps=steps * n_sub,
+                   compile_s=c_s, run_s=r_s, pushes_per_s=B / r_s)
+        if not a.no_images:
+            res = phys(group.stacked, group.height, pb)
+            cams = rollout.stack_cameras([camera.observation_camera()] * B)
+            img = lambda stacked, obj, q, cams: rollout._observations(group, stacked, obj, q,
+                                                                      cams)
+            ci, ri = bench.time_jax(img, group.stacked, pb.obj, res.qpos[:, 1:], cams, repeats=3)
+            row.update(images_compile_s=ci, images_run_s=ri,
+                       pushes_per_s_with_images=B / (r_s + ri))
+        bench.record(**row)
+    bench.save()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,108 @@
+"""HDF5 interaction logs: round trip, atomic writes, validation errors."""
+
+from __future__ import annotations
+
+import os
+
+import h5py
+import numpy as np
+import pytest
+
+from vtcm_jax import camera
+from vtcm_jax import logs as L
+from vtcm_jax.errors import InputError
+
+
+def _inter(T=7, rng=None):
+    rng = rng or np.random.default_rng(0)
+    cams = {n: L.CameraRecord.from_camera(c) for n, c in
+            zip(L.CAMERA_NAMES, [*camera.initial_view_cameras(), camera.observation_camera()])}
+    f = lambda *s: rng.random(s).astype(np.float32)
+    return L.Interaction(
+        name="cube", mass=0.3, friction=0.3, mu_r=0.5,
+        beta=np.array([0.1, 0.1, 0.03, 0.03, 0.03], np.float32), poses=f(T + 1, 3),
+        cameras=cams, view_depth=f(3, 120, 160), cloud=f(50, 3), contact=f(2),
+        direction=np.array([1.0, 0.0], np.float32), speed=0.025, duration=T * 0.1, dt=0.1,
+        images=f(T, 64, 64), forces=f(T, 2), time=((np.arange(T) + 1) * 0.1).astype(np.float32),
+        pusher=f(T + 1, 3))
+
+
+def test_round_trip(tmp_path):
+    a = _inter()
+    p = L.write_interaction(str(tmp_path / "cube-0.h5"), a)
+    b = L.read_interaction(p)
+    for k in a._fields:
+        va, vb = getattr(a, k), getattr(b, k)
+        if k == "cameras":
+            for n in L.CAMERA_NAMES:
+                for x, y in zip(va[n], vb[n]):
+                    np.testing.assert_allclose(x, y, rtol=1e-6)
+        elif isinstance(va, np.ndarray):
+            np.testing.assert_array_equal(va, vb)
+        else:
+            assert va == pytest.approx(vb) if isinstance(va, float) else va == vb
+    assert b.steps == 7
+    cam = b.cameras["observation"].to_camera()
+    assert (cam.height, cam.width) == (64, 64)
+    with h5py.File(p) as f:
+        assert f.attrs["schema_version"] == L.SCHEMA_VERSION
+    assert os.listdir(tmp_path) == ["cube-0.h5"]  # no temporary file left
+
+
+def test_interrupted_write_leaves_no_file(tmp_path, monkeypatch):
+    a = _inter()
+    real = h5py.Group.create_group
+    calls = []
+
+    def boom(self, name, *args, **kw):
+        calls.append(name)
+        if name == "push":  # midway: object, cameras and views already written
+            raise KeyboardInterrupt
+        return real(self, name, *args, **kw)
+
+    monkeypatch.setattr(h5py.Group, "create_group", boom)
+    with pytest.raises(KeyboardInterrupt):
+        L.write_interaction(str(tmp_path / "x.h5"), a)
+    assert "push" in calls and "object" in calls
+    assert os.listdir(tmp_path) == []
+    # an interrupted overwrite keeps the old file intact
+    monkeypatch.setattr(h5py.Group, "create_group", real)
+    L.write_interaction(str(tmp_path / "x.h5"), a)
+    monkeypatch.setattr(h5py.Group, "create_group", boom)
+    with pytest.raises(KeyboardInterrupt):
+        L.write_interaction(str(tmp_path / "x.h5"), a._replace(mass=9.0))
+    assert os.listdir(tmp_path) == ["x.h5"]
+    assert L.read_interaction(str(tmp_path / "x.h5")).mass == pytest.approx(0.3)
+
+
+def _corrupt(path, fn):
+    with h5py.File(path, "a") as f:
+        fn(f)
+
+
+@pytest.mark.parametrize("fn, msg", [
+    (lambda f: f.attrs.__setitem__("schema_version", 99), "schema_version 99 is not supported"),
+    (lambda f: f.attrs.__delitem__("schema_version"), "missing attribute schema_version"),
+    (lambda f: f.__delitem__("push"), "missing group /push"),
+    (lambda f: f["steps"].__delitem__("forces"), "missing forces"),
+    (lambda f: f["cameras"].__delitem__("view1"), "missing group /cameras/view1"),
+    (lambda f: (f["object"].__delitem__("poses"),
+                f["object"].create_dataset("poses", data=np.zeros((3, 3)))),
+     r"poses has shape \(3, 3\), expected 8x3"),
+    (lambda f: f["steps"]["forces"].__setitem__((0, 0), np.nan), "forces contains NaN"),
+    (lambda f: f["object"].attrs.__delitem__("mass"), "missing attribute /object.mass"),
+])
+def test_read_rejects_bad_files(tmp_path, fn, msg):
+    p = L.write_interaction(str(tmp_path / "a.h5"), _inter())
+    _corrupt(p, fn)
+    with pytest.raises(InputError, match=msg):
+        L.read_interaction(p)
+
+
+def test_read_rejects_non_hdf5(tmp_path):
+    p = tmp_path / "a.h5"
+    p.write_text("hello")
+    with pytest.raises(InputError, match="not an HDF5 file"):
+        L.read_interaction(str(p))
+    with pytest.raises(InputError, match="no such file"):
+        L.read_interaction(str(tmp_path / "missing.h5"))
