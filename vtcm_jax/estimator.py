@@ -36,6 +36,7 @@ class InteractionModel(NamedTuple):
     cloud_mask: jax.Array  # [N] bool, real points of a padded cloud
     pose0: jax.Array  # [3] pose at which PC_0 was taken
     camera: Camera  # observation camera
+    soft: render_model.SoftParams | None = None  # soft-splatting parameters (observe_soft only)
 
 
 def process(model: InteractionModel, pose, mass, k):
@@ -47,6 +48,16 @@ def observe(model: InteractionModel, pose, mass, k):
     """Observation model for one sigma point after step ``k``: ``(image [H W], force [2])``."""
     img = render_model.render_hard(model.camera, model.cloud, model.pose0, pose,
                                    mask=model.cloud_mask)
+    force = push_model.step(model.push, pose, mass, model.pusher[k + 1], model.pusher_vel,
+                            model.dt).force
+    return img.reshape(-1), force
+
+
+def observe_soft(model: InteractionModel, pose, mass, k):
+    """As :func:`observe` with the differentiable soft splatting renderer (``model.soft``), so
+    that the filter's output is differentiable in its noise and renderer parameters."""
+    img = render_model.render_soft(model.camera, model.cloud, model.pose0, pose, model.soft,
+                                   mask=model.cloud_mask, radius=1)
     force = push_model.step(model.push, pose, mass, model.pusher[k + 1], model.pusher_vel,
                             model.dt).force
     return img.reshape(-1), force

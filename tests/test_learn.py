@@ -1,0 +1,50 @@
+"""Gradients of the filter's training loss against central finite differences, and one optax
+step that lowers the loss from a badly tuned touch noise (small sizes to keep CI fast)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vtcm_jax import filter as F
+from vtcm_jax import learn as L
+from vtcm_jax import synthetic as S
+
+N, STEPS = 4, 10
+OPTS = F.FilterOptions(n_sigma=16)
+
+
+@pytest.fixture(scope="module")
+def data():
+    model, obs, truth = S.make_interactions(jax.random.PRNGKey(0), N, steps=STEPS, n_points=128)
+    prior = S.priors(truth.poses[:, 0], jnp.full(N, 0.5), jnp.full(N, 0.0625))
+    keys = jax.random.split(jax.random.PRNGKey(3), N)
+    return prior, obs, model, truth.mass, keys
+
+
+def test_gradients_match_finite_differences(data):
+    t0 = L.to_tunables(F.default_params(sigma_touch=1.5))
+    f = lambda t: L.loss_fn(t, *data, options=OPTS)
+    _, g = L.loss_and_grad(t0, *data, options=OPTS)
+    eps = 1e-2
+    for name in ("log_sigma_touch", "log_sigma_vision"):
+        x = getattr(t0, name)
+        fd = (f(t0._replace(**{name: x + eps})) - f(t0._replace(**{name: x - eps}))) / (2 * eps)
+        np.testing.assert_allclose(getattr(g, name), fd, rtol=0.05, atol=1e-4)
+    for j in range(3):
+        q = t0.log_q
+        fd = (f(t0._replace(log_q=q.at[j].add(eps))) - f(t0._replace(log_q=q.at[j].add(-eps)))) / (2 * eps)
+        np.testing.assert_allclose(g.log_q[j], fd, rtol=0.1, atol=2e-4)
+    assert abs(float(g.log_sigma_touch)) > 1e-3  # the touch noise matters for the mass
+    assert all(np.all(np.isfinite(np.asarray(a))) for a in jax.tree.leaves(g))
+
+
+def test_adam_steps_reduce_the_loss(data):
+    t0 = L.to_tunables(F.default_params(sigma_touch=3.0))
+    prior, obs, model, gt, keys = data
+    t, losses = L.fit(t0, prior, obs, model, gt, key=jax.random.PRNGKey(1), steps=4,
+                      learning_rate=0.2, options=OPTS)
+    assert float(jnp.exp(t.log_sigma_touch)) < 3.0
+    before = L.loss_fn(t0, *data, options=OPTS)
+    after = L.loss_fn(t, *data, options=OPTS)
+    assert after < before
