@@ -85,6 +85,20 @@ def partial_cloud(shape: dict, rng, *, n_points: int = 2000, noise: float = 0.00
     return cloud[rng.permutation(len(cloud))]
 
 
+def full_cloud(shape: dict, rng, *, n_points: int = 1000, noise: float = 0.001,
+                outlier_frac: float = 0.1) -> np.ndarray:
+    """A cloud of the whole surface (no occlusion), isotropic noise, uniform outliers in the
+    enlarged bounding box: for the 6-DoF model, whose pose may be tilted."""
+    beta, R, t = shape["beta"], shape["rotation"], shape["translation"]
+    n_out = int(round(outlier_frac * n_points))
+    p, _ = surface_samples(beta, R, t, n_points - n_out, rng)
+    p = p + rng.normal(0.0, noise, p.shape)
+    r = 1.2 * np.max(beta[2:5])
+    out = rng.uniform(t - r, t + r, (n_out, 3))
+    cloud = np.concatenate([p, out])
+    return cloud[rng.permutation(len(cloud))]
+
+
 def make_dataset(n: int, seed: int, *, n_points: int = 2000, noise=(0.0005, 0.002),
                  outliers=(0.0, 0.3)):
     """``n`` shapes and their clouds: (list of shape dicts, points [n, n_points, 3])."""

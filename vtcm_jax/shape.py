@@ -411,12 +411,23 @@ def _check_options(outlier_ratio, pose, table):
     return w0, {True: "on", False: "off", "auto": "auto"}[table]
 
 
+def batched_fitter(*, outlier_ratio: float = 0.1, pose: str = "yaw", table: bool | str = "auto",
+                   table_z: float = 0.0, max_iters: int = 20, max_switches: int = 3,
+                   mstep: str = "lm", inner_steps: int = 3, switch_steps: int = 5,
+                   rel_tol: float = 1e-3, cost_tol: float = 1e-8, param_tol: float = 1e-4):
+    """The batched fit as a jittable ``f(points [B, C, 3], mask [B, C]) -> SuperquadricFit`` on
+    already padded, validated arrays (no host checks). Options as in :func:`fit_superquadrics`."""
+    w0, table_s = _check_options(outlier_ratio, pose, table)
+    if mstep not in ("lm", "lbfgs"):
+        raise InputError(f"mstep: must be 'lm' or 'lbfgs', got {mstep!r}")
+    opts = _Options(pose, table_s, int(max_iters), int(max_switches), int(inner_steps),
+                    int(switch_steps), mstep)
+    consts = tuple(jnp.asarray(v, jnp.float32) for v in (w0, table_z, rel_tol, cost_tol, param_tol))
+    return lambda points, mask: _fit_batch(points, mask, *consts, opts=opts)
+
+
 def fit_superquadrics(points, mask=None, *, outlier_ratio: float = 0.1, pose: str = "yaw",
-                      table: bool | str = "auto", table_z: float = 0.0, max_iters: int = 20,
-                      max_switches: int = 3, mstep: str = "lm", inner_steps: int = 3,
-                      switch_steps: int = 5,
-                      rel_tol: float = 1e-3, cost_tol: float = 1e-8,
-                      param_tol: float = 1e-4) -> SuperquadricFit:
+                      table: bool | str = "auto", **options) -> SuperquadricFit:
     """Fit one superquadric per cloud, all clouds in one jitted, vmapped EMS program.
 
     Args:
@@ -426,10 +437,14 @@ def fit_superquadrics(points, mask=None, *, outlier_ratio: float = 0.1, pose: st
       pose: ``"yaw"`` (default, SQ z-axis vertical) or ``"6dof"`` (METHOD.md A2).
       table: tie the centre height to ``table_z + az`` (True), never (False), or per cloud when
         it rests on the plane (``"auto"``, default); yaw model only.
-      max_iters, max_switches, inner_steps, switch_steps: fixed budgets (A6).
+      options: ``table_z`` (m, default 0), ``mstep`` (``"lm"``, default: Levenberg-Marquardt, or
+        ``"lbfgs"``: optax L-BFGS), fixed budgets ``max_iters`` (20), ``max_switches`` (3),
+        ``inner_steps`` (3 M-step iterations), ``switch_steps`` (5 per candidate), and the stop
+        tolerances ``rel_tol`` (1e-3), ``cost_tol`` (1e-8, mean weighted squared distance in the
+        rescaled frame), ``param_tol`` (1e-4) (A6).
     Returns a :class:`SuperquadricFit` whose leaves have a leading ``[B]`` axis.
     """
-    w0, table_s = _check_options(outlier_ratio, pose, table)
+    fn = batched_fitter(outlier_ratio=outlier_ratio, pose=pose, table=table, **options)
     try:
         pts = np.asarray(points, dtype=np.float32)
     except (TypeError, ValueError) as e:
@@ -451,11 +466,7 @@ def fit_superquadrics(points, mask=None, *, outlier_ratio: float = 0.1, pose: st
     pts = np.where(msk[..., None], pts, 0.0)
     pts = np.pad(pts, ((0, 0), (0, cap - pts.shape[1]), (0, 0)))
     msk = np.pad(msk, ((0, 0), (0, cap - msk.shape[1])))
-    opts = _Options(pose, table_s, int(max_iters), int(max_switches), int(inner_steps),
-                    int(switch_steps), mstep)
-    f32 = lambda v: jnp.asarray(v, jnp.float32)
-    return _fit_batch(jnp.asarray(pts), jnp.asarray(msk), f32(w0), f32(table_z), f32(rel_tol),
-                      f32(cost_tol), f32(param_tol), opts=opts)
+    return fn(jnp.asarray(pts), jnp.asarray(msk))
 
 
 def fit_superquadric(points, *, outlier_ratio: float = 0.1, **kwargs) -> SuperquadricFit:
