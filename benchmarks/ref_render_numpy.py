@@ -65,6 +65,29 @@ def render_numpy(points_world, pose0, pose, K, R_cw, t_cw, height, width, z_near
     return val
 
 
+def render_numpy_vectorized(points_world, pose0, pose, K, R_cw, t_cw, height, width, z_near,
+                            z_far, *, mask=None) -> np.ndarray:
+    """Depth-encoded z-buffer as a NumPy user would vectorise it over points (``np.maximum.at``).
+
+    Same image as :func:`render_numpy` with the depth encoding (which decreases with Z, so the
+    nearest point is the largest value); a stronger host baseline than the per-point loop.
+    """
+    K, R_cw, t_cw = (np.asarray(a, dtype=np.float64) for a in (K, R_cw, t_cw))
+    pc = move_points_numpy(points_world, pose0, pose) @ R_cw.T + t_cw
+    X, Y, Z = pc.T
+    ok = Z > z_near
+    if mask is not None:
+        ok &= np.asarray(mask, bool)
+    Zs = np.where(ok, Z, 1.0)
+    u = K[0, 0] * X / Zs + K[0, 1] * Y / Zs + K[0, 2]
+    v = K[1, 1] * Y / Zs + K[1, 2]
+    ok &= (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    pix = np.floor(v[ok]).astype(np.int64) * width + np.floor(u[ok]).astype(np.int64)
+    img = np.zeros(height * width)
+    np.maximum.at(img, pix, np.clip((z_far - Z[ok]) / (z_far - z_near), 0.0, 1.0))
+    return img.reshape(height, width)
+
+
 def render_numpy_batch(points_world, pose0, poses, K, R_cw, t_cw, height, width, z_near, z_far,
                        **kw) -> np.ndarray:
     """Loop of :func:`render_numpy` over ``poses [C, 3]``, one pose at a time: ``[C, H, W]``."""

@@ -95,6 +95,25 @@ def test_render_poses_vmaps_over_sigma_points(rng):
                                       np.asarray(hard(CAM, pts, jnp.zeros(3), poses[k])))
 
 
+def test_hard_renderer_nested_vmap_and_gradient_are_safe(rng):
+    # sigma points x interactions: the custom vmap rule flattens both levels into one scatter
+    pts = jnp.asarray(np.stack([_cloud(rng, n=200)[0] for _ in range(2)]), jnp.float32)
+    poses = jnp.asarray(rng.normal(0, [0.01, 0.01, 0.2], (2, 3, 3)), jnp.float32)
+    gray = jnp.asarray(rng.uniform(0, 1, 200), jnp.float32)
+    for enc in ("depth", "luminance"):
+        def one(p, q, enc=enc):
+            return render.render_hard(CAM, p, jnp.zeros(3), q, gray=gray, encoding=enc)
+
+        f = jax.vmap(jax.vmap(one, (None, 0)))
+        imgs = np.asarray(jax.jit(f)(pts, poses))
+        for b in range(2):
+            for c in range(3):
+                np.testing.assert_array_equal(imgs[b, c], np.asarray(
+                    hard(CAM, pts[b], jnp.zeros(3), poses[b, c], gray=gray, encoding=enc)))
+    g = jax.grad(lambda q: jnp.sum(render.render_hard(CAM, pts[0], jnp.zeros(3), q)))(poses[0, 0])
+    np.testing.assert_array_equal(np.asarray(g), 0.0)  # a z-buffer has no useful gradient
+
+
 def test_hard_renderer_has_no_dense_pixel_by_point_tensor():
     n = 2048
     pts = jnp.zeros((n, 3))

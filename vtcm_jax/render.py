@@ -14,9 +14,11 @@ Encodings (A15): ``"depth"`` (the project's default, the A15 depth option): obje
 Two renderers, both written for one pose and vmapped over sigma points / interactions:
 
 * :func:`render_hard`, the paper's z-buffer: a scatter over the flat pixel index (no dense
-  pixel x point tensor), memory O(N + H W). In depth mode the encoding decreases with Z, so the
-  nearest point's value is a scatter-max of the encoded values (done on their int32 bit
-  patterns, which order like the non-negative floats and use native integer atomics on GPUs).
+  pixel x point tensor), memory O(N + H W); under vmap the scatters of all sigma points and
+  interactions become one flat scatter (a custom vmap rule). In depth mode the encoding
+  decreases with Z, so the nearest point's value is a scatter-max of the encoded values (done
+  on their int32 bit patterns, which order like the non-negative floats and use native integer
+  atomics on GPUs).
   In luminance mode a scatter-min of Z is followed by a scatter-min of the point index among
   the points at that depth (first index wins ties), then a gather of ``g``. No useful gradient.
 * :func:`render_soft`, softmax splatting (Niklaus & Liu 2020): each point spreads over a
@@ -35,10 +37,12 @@ dropped.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+from jax.custom_batching import custom_vmap
 
 from vtcm_jax.camera import Camera
 
@@ -102,6 +106,34 @@ def _visible(cam: Camera, u, v, Z, mask):
     return ok if mask is None else ok & mask
 
 
+@functools.cache
+def _binned(op: str, nbins: int, init, dtype):
+    """``full(nbins, init).at[idx].<op>(vals)`` for one image, flattening batches under vmap.
+
+    XLA lowers a vmapped scatter to a scatter with batch dimensions, which runs several times
+    slower on CPU than one flat scatter of the same updates (measured in
+    benchmarks/bench_render.py). The custom vmap rule offsets each batch member's indices into
+    its own ``nbins`` slice of one flat buffer and calls this function again, so nested vmaps
+    (sigma points x interactions) end in a single 1-D scatter. No gradient: callers pass values
+    through ``stop_gradient``.
+    """
+
+    @custom_vmap
+    def scatter(idx, vals):
+        return getattr(jnp.full(nbins, init, dtype).at[idx], op)(vals, mode="drop")
+
+    @scatter.def_vmap
+    def _rule(axis_size, in_batched, idx, vals):
+        n = idx.shape[-1]
+        idx = idx if in_batched[0] else jnp.broadcast_to(idx, (axis_size, n))
+        vals = vals if in_batched[1] else jnp.broadcast_to(vals, (axis_size, n))
+        off = idx + nbins * jnp.arange(axis_size, dtype=idx.dtype)[:, None]
+        out = _binned(op, axis_size * nbins, init, dtype)(off.reshape(-1), vals.reshape(-1))
+        return out.reshape(axis_size, nbins), True
+
+    return scatter
+
+
 def _check_encoding(encoding, gray):
     if encoding not in ENCODINGS:
         raise ValueError(f"encoding must be one of {ENCODINGS}, got {encoding!r}")
@@ -122,17 +154,20 @@ def render_hard(cam: Camera, points, pose0, pose, *, mask=None, gray=None,
     ok = _visible(cam, u, v, Z, mask)
     # out-of-image / invalid points go to a dump slot H*W, dropped afterwards
     pix = jnp.where(ok, jnp.floor(v).astype(jnp.int32) * W + jnp.floor(u).astype(jnp.int32), H * W)
+    Z = jax.lax.stop_gradient(Z)
+    nb = H * W + 1
     if encoding == "depth":
-        val = jnp.where(ok, encode_depth(cam, Z), 0.0)
+        val = jnp.where(ok, encode_depth(cam, Z), 0.0).astype(jnp.float32)
         bits = jax.lax.bitcast_convert_type(val, jnp.int32)  # order-preserving for val >= 0
-        img = jnp.zeros(H * W + 1, jnp.int32).at[pix].max(bits, mode="drop")
-        img = jax.lax.bitcast_convert_type(img, jnp.float32)
+        img = jax.lax.bitcast_convert_type(_binned("max", nb, 0, jnp.int32)(pix, bits),
+                                           jnp.float32)
     else:
         n = points.shape[0]
-        zbuf = jnp.full(H * W + 1, jnp.inf, Z.dtype).at[pix].min(jnp.where(ok, Z, jnp.inf))
+        zbuf = _binned("min", nb, float("inf"), jnp.float32)(
+            pix, jnp.where(ok, Z, jnp.inf).astype(jnp.float32))
         front = ok & (Z == zbuf[pix])
-        first = jnp.full(H * W + 1, n, jnp.int32).at[pix].min(
-            jnp.where(front, jnp.arange(n, dtype=jnp.int32), n))
+        first = _binned("min", nb, n, jnp.int32)(
+            pix, jnp.where(front, jnp.arange(n, dtype=jnp.int32), n))
         g = jnp.concatenate([jnp.asarray(gray, jnp.float32), jnp.zeros(1, jnp.float32)])
         img = g[first]
     return img[: H * W].reshape(H, W)
