@@ -6,8 +6,8 @@ from __future__ import annotations
 import jax
 import numpy as np
 import pytest
-
 import shapegen
+
 from vtcm_jax import shape
 from vtcm_jax.errors import InputError
 
@@ -19,10 +19,16 @@ def dataset():
     return shapegen.make_dataset(N_SHAPES, seed=20240611)
 
 
+N_SHORT = 1700  # cloud 1 is padded: only its first N_SHORT points are valid, the rest garbage
+
+
 @pytest.fixture(scope="module")
 def batched(dataset):
     _, clouds = dataset
-    return jax.tree.map(np.asarray, shape.fit_superquadrics(clouds, None))
+    pts, mask = clouds.copy(), np.ones(clouds.shape[:2], bool)
+    pts[1, N_SHORT:] = 5.0  # far-off garbage under mask False must not matter
+    mask[1, N_SHORT:] = False
+    return jax.tree.map(np.asarray, shape.fit_superquadrics(pts, mask))
 
 
 def test_accuracy_on_partial_views(dataset, batched):
@@ -51,8 +57,9 @@ def test_accuracy_on_partial_views(dataset, batched):
 
 
 def test_batched_equals_per_cloud_and_no_recompile(dataset, batched):
+    """Per-cloud fits equal the batched ones (cloud 1 also checks the padding mask)."""
     _, clouds = dataset
-    singles = [shape.fit_superquadric(clouds[i]) for i in (0, 1)]
+    singles = [shape.fit_superquadric(clouds[0]), shape.fit_superquadric(clouds[1][:N_SHORT])]
     n_compiled = shape._fit_batch._cache_size()
     # a different cloud of another size in the same capacity bucket reuses the program
     jax.block_until_ready(shape.fit_superquadric(clouds[2][:1900]))
@@ -64,14 +71,27 @@ def test_batched_equals_per_cloud_and_no_recompile(dataset, batched):
         assert int(f.iterations) == int(batched.iterations[i])
 
 
-def test_padding_mask_is_ignored(dataset, batched):
-    """Padded rows (even garbage ones) under mask False do not change the fit."""
-    _, clouds = dataset
-    pts = np.concatenate([clouds[:2], np.full((2, 48, 3), 5.0)], axis=1)  # capacity stays 2048
-    mask = np.zeros(pts.shape[:2], bool)
-    mask[:, :2000] = True
-    f = shape.fit_superquadrics(pts, mask)
-    np.testing.assert_allclose(f.beta, batched.beta[:2], rtol=2e-3, atol=1e-5)
+def test_six_dof_recovers_tilted_shapes():
+    """pose="6dof" (METHOD.md A2 option, full candidate set) on whole-surface clouds of tilted
+    superquadrics, isotropic 1 mm noise, 10 % outliers."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(5)
+    shapes, clouds = [], []
+    for _ in range(4):
+        s = shapegen.random_shape(rng)
+        s["rotation"] = Rotation.random(random_state=int(rng.integers(2**31))).as_matrix()
+        s["translation"] = rng.uniform(-0.1, 0.1, 3) + [0.0, 0.0, 0.3]
+        shapes.append(s)
+        clouds.append(shapegen.full_cloud(s, rng, n_points=1000))
+    f = jax.tree.map(np.asarray, shape.fit_superquadrics(np.stack(clouds), pose="6dof"))
+    rel = [shapegen.surface_distance(s["beta"], s["rotation"], s["translation"], f.beta[i],
+                                     f.rotation[i], f.translation[i], n=6000)
+           / np.linalg.norm(s["beta"][2:]) for i, s in enumerate(shapes)]
+    print(f"\n6-DoF surface distance / size: {np.round(100 * np.asarray(rel), 3)} %")
+    assert np.median(rel) < 0.005 and max(rel) < 0.05
+    np.testing.assert_allclose(np.einsum("bij,bkj->bik", f.rotation, f.rotation),
+                               np.broadcast_to(np.eye(3), (4, 3, 3)), atol=1e-5)
 
 
 @pytest.mark.parametrize("points, match", [
