@@ -305,8 +305,9 @@ def _init(x, m, opts, table_z):
     vol = jnp.prod(jnp.maximum(hi - lo, 1e-3))
     t0 = jnp.zeros(3, x.dtype)
     if opts.pose == "yaw":
-        # on the table the top is seen: az from the height above the plane, centre at z_table + az
-        az_t = 0.5 * (zmax - z_table)
+        # on the table: centre at z_table + az, with az from the median height above the plane
+        # (robust to outliers above the object, unlike the top of the cloud)
+        az_t = jnp.maximum(0.75 * _masked_median(xs[:, 2] - z_table, m), 1e-2)
         a0 = a0.at[2].set(jnp.where(table_on, az_t, a0[2]))
         t0 = t0.at[2].set(jnp.where(table_on, z_table + az_t, 0.0))
     a0 = jnp.maximum(a0, 1e-2)
