@@ -28,7 +28,6 @@ def main(argv=None):
     sizes = [1, 4] if a.quick else [int(s) for s in a.sizes.split(",")]
     duration = 1.0 if a.quick else a.duration
 
-    import jax
     import jax.numpy as jnp
 
     from vtcm_jax import camera

@@ -2,8 +2,10 @@
 
 For every object two 5 s pushes at 25 mm/s from the start pose (0, 0, 0):
   * ``centre``: contact at the footprint boundary on -y, pushed along +y through the centre;
-  * ``oblique``: contact at polar angle -pi/2 - 0.6 rad, aimed at the centre (off the face
-    normal for flat faces, so the finger slides on the face and the object turns).
+  * ``oblique``: contact at polar angle -pi/2 - 0.25 rad, aimed at the centre (14 deg off the
+    normal of a flat face, inside the finger's friction cone, so the object turns while the
+    finger sticks). (At 0.6 rad the finger slides the whole face and off its corner within 5 s,
+    a push the paper's affordance would not choose.)
 Reported per push: final planar position error (mm), yaw error (deg), and the relative error of
 the mean force magnitude over the sliding phase (t >= 1 s, pusher-on-object, world frame).
 Targets: median position error <= 5 mm, sliding force within 15 %.
@@ -50,7 +52,7 @@ def main(argv=None):
         specs = [s for s in specs if s.name in ("cube_light", "cyl_heavy", "ball", "hex_light")]
     duration = a.duration or (2.0 if a.quick else 5.0)
     dt, speed = 0.1, 0.025
-    kinds = {"centre": (-np.pi / 2, 0.0), "oblique": (-np.pi / 2 - 0.6, 0.0)}
+    kinds = {"centre": (-np.pi / 2, 0.0), "oblique": (-np.pi / 2 - 0.25, 0.0)}
 
     bench = Bench("validate_push")
     rows = []
@@ -72,7 +74,7 @@ def main(argv=None):
         res = jax.tree_util.tree_map(np.asarray, rollout.push_batch(group, pb, duration=duration,
                                                                     dt=dt))
         sim_s = time.perf_counter() - t0
-        for b, (j, i, kind, c, d) in enumerate(pushes):
+        for b, (_, i, kind, c, d) in enumerate(pushes):
             s = specs[i]
             beta = np.asarray(s.beta)
             # the analytic model needs the contact on its superellipse: project radially

@@ -16,7 +16,8 @@ from vtcm_jax.errors import InputError
 def _inter(T=7, rng=None):
     rng = rng or np.random.default_rng(0)
     cams = {n: L.CameraRecord.from_camera(c) for n, c in
-            zip(L.CAMERA_NAMES, [*camera.initial_view_cameras(), camera.observation_camera()])}
+            zip(L.CAMERA_NAMES, [*camera.initial_view_cameras(), camera.observation_camera()],
+                strict=True)}
     f = lambda *s: rng.random(s).astype(np.float32)
     return L.Interaction(
         name="cube", mass=0.3, friction=0.3, mu_r=0.5,
@@ -35,7 +36,7 @@ def test_round_trip(tmp_path):
         va, vb = getattr(a, k), getattr(b, k)
         if k == "cameras":
             for n in L.CAMERA_NAMES:
-                for x, y in zip(va[n], vb[n]):
+                for x, y in zip(va[n], vb[n], strict=True):
                     np.testing.assert_allclose(x, y, rtol=1e-6)
         elif isinstance(va, np.ndarray):
             np.testing.assert_array_equal(va, vb)

@@ -140,7 +140,8 @@ def _get(f, key, path, shape, *, allow_nonfinite=False):
     if key not in f:
         raise InputError(f"{path}: missing {key}")
     a = np.asarray(f[key][()])
-    if len(shape) != a.ndim or any(s is not None and s != d for s, d in zip(shape, a.shape)):
+    if len(shape) != a.ndim or any(
+            s is not None and s != d for s, d in zip(shape, a.shape, strict=True)):
         want = "x".join("N" if s is None else str(s) for s in shape) or "scalar"
         raise InputError(f"{path}: {key} has shape {a.shape}, expected {want}")
     if not allow_nonfinite and not np.all(np.isfinite(a)):

@@ -65,23 +65,20 @@ def _pad(a, n):
     return np.concatenate([a, np.repeat(a[-1:], n - len(a), axis=0)])
 
 
-def run_pushes(specs, pushes: list[Push], *, duration=5.0, dt=rollout.DT, speed=0.025,
-               batch: int = 32, images: bool = True, key=None, sigma_force=0.0,
+def run_pushes(specs, pushes: list[Push], *, key, duration=5.0, dt=rollout.DT, speed=0.025,
+               batch: int = 32, images: bool = True, sigma_force=0.0,
                sigma_depth=0.0, n_points=2000, progress=None):
     """Run ``pushes`` and yield ``(push, Interaction)`` one by one.
 
     Pushes are grouped by object type and run in fixed-size batches of ``batch`` (the last one
-    padded), so each type compiles once. ``key`` is needed for noise and cloud subsampling.
+    padded), so each type compiles once. ``key`` (a JAX PRNG key) drives the sensor noise
+    (``sigma_force`` N, ``sigma_depth`` m, Gaussian) and the cloud subsampling.
     ``progress(n)`` is called after each batch with the number of finished pushes.
     """
     from vtcm_jax.logs import CAMERA_NAMES, CameraRecord, Interaction
 
-    if key is None:
-        key = jax.random.key(0) if (sigma_force == 0 and sigma_depth == 0) else None
-    if key is None:
-        raise ValueError("sensor noise needs a PRNG key")
     groups = rollout.group_objects(specs)
-    for gi, (idx, group) in enumerate(groups):
+    for idx, group in groups:
         local = {g: j for j, g in enumerate(idx)}
         mine = [p for p in pushes if p.obj in local]
         for b0 in range(0, len(mine), batch):
@@ -126,7 +123,7 @@ def run_pushes(specs, pushes: list[Push], *, duration=5.0, dt=rollout.DT, speed=
                     vh, vw = view_cams[j][0].height, view_cams[j][0].width
                     dep_j, cloud = np.zeros((3, vh, vw), np.float32), np.zeros((0, 3))
                 cams = dict(zip(CAMERA_NAMES, [CameraRecord.from_camera(c)
-                                                for c in (*view_cams[j], oc_j)]))
+                                                for c in (*view_cams[j], oc_j)], strict=True))
                 inter = Interaction(
                     name=spec.name, mass=spec.mass, friction=spec.friction, mu_r=scene.MU_R,
                     beta=np.asarray(spec.beta, np.float32), poses=res_np.poses[j], cameras=cams,

@@ -99,8 +99,8 @@ def _fit_superellipse(poly_radius, phi) -> tuple[float, float, float]:
     for e2 in np.linspace(0.1, 2.0, 96):
         for ry in np.linspace(0.8, 1.2, 21):  # aspect around the extents
             ax, ay = 1.0, ry * ext_y / ext_x
-            base = (np.abs(np.cos(phi) / ax) ** (2 / e2) + np.abs(np.sin(phi) / ay) ** (2 / e2)) ** (
-                -e2 / 2)
+            g = np.abs(np.cos(phi) / ax) ** (2 / e2) + np.abs(np.sin(phi) / ay) ** (2 / e2)
+            base = g ** (-e2 / 2)
             s = np.dot(base, poly_radius) / np.dot(base, base)  # closed-form scale
             err = np.sum((s * base - poly_radius) ** 2)
             if err < best[0]:

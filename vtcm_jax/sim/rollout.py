@@ -73,7 +73,7 @@ class SimGroup:
     def model(self, leaves):
         """The MJX model of one object from its varying leaves (a tuple, one object's slice)."""
         full = list(self.const_leaves)
-        for i, v in zip(self.varying, leaves):
+        for i, v in zip(self.varying, leaves, strict=True):
             full[i] = v
         return jax.tree_util.tree_unflatten(self.treedef, full)
 
@@ -206,6 +206,9 @@ def push_batch(group: SimGroup, batch: PushBatch, *, duration: float = 5.0,
     """Simulate a batch of pushes of the group's objects (vmapped, one compiled program)."""
     steps = int(round(duration / dt))
     n_sub = int(round(dt / float(group.mjm.opt.timestep)))
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # strong dtypes: one program for every call
+    batch = PushBatch(jnp.asarray(batch.obj, jnp.int32), f32(batch.pose0), f32(batch.contact),
+                      f32(batch.direction), f32(batch.speed))
     return _push_batch(group, group.stacked, group.height, batch, steps=steps, n_sub=n_sub)
 
 

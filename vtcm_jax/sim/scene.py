@@ -80,7 +80,7 @@ def support_points(spec: ObjectSpec, n: int = N_SUPPORT) -> np.ndarray:
     cdf /= cdf[-1]
     grid = np.concatenate([phi, [2 * np.pi]])
     pts = []
-    for ring, (s0, s1, off) in enumerate([(0.0, np.sqrt(0.5), 0.0), (np.sqrt(0.5), 1.0, 0.5)]):
+    for s0, s1, off in [(0.0, np.sqrt(0.5), 0.0), (np.sqrt(0.5), 1.0, 0.5)]:
         s = 2.0 / 3.0 * (s1**3 - s0**3) / (s1**2 - s0**2)  # area-mean radius of the annulus
         q = (np.arange(k) + 0.5 + off) / k % 1.0
         ang = np.interp(q, cdf, grid)

@@ -1,0 +1,170 @@
+"""MJX push scenes: sliding force, MJX vs CPU MuJoCo, ray-cast images, clouds, CLI.
+
+MJX compiles slowly on a CPU, so one module fixture runs every program once (two boxes, two
+1.5 s pushes, observation images and initial views) and the CLI test reuses those shapes.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from vtcm_jax.cli import main
+from vtcm_jax.logs import read_interaction
+from vtcm_jax.sim import dataset, rollout, scene
+from vtcm_jax.sim.objects import parse_spec
+
+DURATION = 1.5
+SPEC = {"objects": [
+    {"name": "cube", "shape": {"type": "box", "half_extents": [0.03, 0.03, 0.03]}, "mass": 0.4},
+    {"name": "slab", "shape": {"type": "box", "half_extents": [0.05, 0.03, 0.02]}, "mass": 0.25}]}
+
+
+@pytest.fixture(scope="module")
+def sim():
+    specs = parse_spec(SPEC)
+    pushes = []
+    for i, (yaw, phi) in enumerate([(0.3, -np.pi / 2), (-0.5, np.pi)]):
+        pose0 = np.array([0.0, 0.0, yaw])
+        c, d = dataset.boundary_push(specs[i], pose0, phi)  # through the centre
+        pushes.append(dataset.Push(i, 0, pose0, c, d))
+    out = list(dataset.run_pushes(specs, pushes, duration=DURATION, batch=2,
+                                  key=jax.random.key(1)))
+    return specs, pushes, [o[1] for o in out]
+
+
+def test_sliding_force_approaches_mu_m_g(sim):
+    specs, pushes, inters = sim
+    for s, p, it in zip(specs, pushes, inters, strict=True):
+        f = it.forces[5:]  # after the 0.5 s start-up
+        mag = np.linalg.norm(f, axis=1)
+        assert mag.mean() == pytest.approx(0.3 * s.mass * 9.81, rel=0.03)
+        # pusher on object: along the push direction
+        assert np.all(f @ p.direction > 0.95 * mag)
+        # a push through the centre translates without turning, at the pusher's speed
+        assert abs(it.poses[-1, 2] - p.pose0[2]) < np.deg2rad(0.5)
+        travel = (it.poses[-1, :2] - it.poses[0, :2]) @ p.direction
+        assert travel == pytest.approx(0.025 * DURATION, abs=2e-3)
+        np.testing.assert_allclose(it.time, (np.arange(it.steps) + 1) * 0.1, rtol=1e-6)
+
+
+def test_mjx_matches_cpu_mujoco(sim):
+    """Replay push 0 in CPU MuJoCo (float64) with the same controls and compare."""
+    specs, pushes, inters = sim
+    s, p, it = specs[0], pushes[0], inters[0]
+    m = scene.build_model(s)
+    m.jnt_axis[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "spin")] = [
+        -p.direction[1], p.direction[0], 0.0]
+    d = mujoco.MjData(m)
+    start = p.contact - scene.PUSHER_RADIUS * p.direction
+    d.qpos[:] = [*p.pose0[:2], 0.0, p.pose0[2], *start, 0.0]
+    d.ctrl[:] = start
+    mujoco.mj_step(m, d, 10)  # settle, as push_one does
+    vel, h = p.direction * 0.025, m.opt.timestep
+    n_sub = int(round(0.1 / h))
+    poses, forces = [d.qpos[[0, 1, 3]].copy()], []
+    for k in range(it.steps):
+        acc = np.zeros(2)
+        for j in range(n_sub):
+            d.ctrl[:] = start + vel * (k * n_sub + j + 1) * h + vel * scene.KV / scene.KP
+            mujoco.mj_step(m, d)
+            acc += d.actuator_force[:2]
+        poses.append(d.qpos[[0, 1, 3]].copy())
+        forces.append(acc / n_sub)
+    np.testing.assert_allclose(it.poses, np.array(poses), atol=2e-4)
+    forces = np.array(forces)
+    mumg = 0.3 * s.mass * 9.81
+    # the sliding force oscillates by a few % (soft-contact stick-slip of the supports) and
+    # float32 vs float64 shifts its phase: per step within 8 %, the mean within 1 %
+    np.testing.assert_allclose(it.forces, forces, atol=0.08 * mumg)
+    np.testing.assert_allclose(it.forces[5:].mean(0), forces[5:].mean(0), atol=0.01 * mumg)
+
+
+def _box_depth_reference(cam, pose, half, height):
+    """NumPy slab-method ray/box intersection: camera-frame depth of the box, 0 elsewhere
+    (the pusher is ignored: the caller masks pixels near it)."""
+    K, R, t = (np.asarray(x, np.float64) for x in (cam.K, cam.R_cw, cam.t_cw))
+    j, i = np.meshgrid(np.arange(cam.width) + 0.5, np.arange(cam.height) + 0.5)
+    d_cam = np.stack([j, i, np.ones_like(i)], -1) @ np.linalg.inv(K).T
+    d_w = d_cam @ R
+    o_w = -R.T @ t
+    c, s_ = np.cos(pose[2]), np.sin(pose[2])
+    Rz = np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1]])
+    o = Rz.T @ (o_w - np.array([pose[0], pose[1], height]))
+    dv = d_w @ Rz  # Rz^T d
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = (-np.asarray(half) - o) / dv, (np.asarray(half) - o) / dv
+    tmin = np.minimum(t1, t2).max(-1)
+    tmax = np.maximum(t1, t2).min(-1)
+    hit = (tmax >= tmin) & (tmin > 0)
+    return np.where(hit, tmin, 0.0)  # d_cam has z = 1: the ray parameter is Z
+
+
+def test_images_match_numpy_ray_box(sim):
+    specs, pushes, inters = sim
+    s, it = specs[1], inters[1]
+    cam = it.cameras["observation"].to_camera()
+    k = it.steps - 1
+    Z = _box_depth_reference(cam, it.poses[k + 1], s.size, scene.bottom_height(s))
+    ref = np.where(Z > 0, np.clip((float(cam.z_far) - Z) / float(cam.z_far - cam.z_near), 0, 1),
+                   0.0)
+    img = it.images[k]
+    # the finger may hide a few pixels: compare where the reference and image both see the box
+    both = (ref > 0) & (img > 0)
+    assert both.sum() > 100
+    assert ((ref > 0) != (img > 0)).sum() < 0.05 * both.sum()
+    np.testing.assert_allclose(img[both], ref[both], atol=2e-3)
+    assert img.min() == 0.0 and img.max() <= 1.0  # table segmented away as background
+
+
+def test_initial_views_cloud_on_the_surface(sim):
+    specs, pushes, inters = sim
+    s, it = specs[0], inters[0]
+    assert 500 <= len(it.cloud) <= 2000
+    pose = it.poses[0]
+    c, sn = np.cos(pose[2]), np.sin(pose[2])
+    p = it.cloud - np.array([pose[0], pose[1], scene.bottom_height(s)])
+    local = p @ np.array([[c, -sn, 0], [sn, c, 0], [0, 0, 1]])  # R^T p for row vectors
+    # every point lies on the box surface: max |local / half| = 1
+    u = np.max(np.abs(local) / np.asarray(s.size), axis=1)
+    np.testing.assert_allclose(u, 1.0, atol=2e-3)
+    # the three views see more than one face (a multi-view cloud)
+    assert (np.abs(local[:, 2] - s.size[2]) < 1e-3).mean() < 0.9
+
+
+def test_second_batch_does_not_recompile(sim):
+    specs, pushes, _ = sim
+    (idx, group), = rollout.group_objects(specs)
+    n0 = rollout._push_batch._cache_size()
+    pb = rollout.PushBatch(jnp.array([1, 0]), jnp.array([[0.01, 0.0, 0.2], [0.0, 0.0, 0.0]]),
+                           jnp.array([[0.01, -0.03], [-0.03, 0.0]]),
+                           jnp.array([[0.0, 1.0], [1.0, 0.0]]), jnp.full(2, 0.02))
+    jax.block_until_ready(rollout.push_batch(group, pb, duration=DURATION))
+    assert rollout._push_batch._cache_size() == n0
+
+
+def test_cli_simulate(sim, tmp_path, capsys):
+    spec = tmp_path / "spec.json"
+    spec.write_text(json.dumps(SPEC))
+    out = tmp_path / "out"
+    rc = main(["simulate", "--objects", str(spec), "--out", str(out), "--pushes", "1",
+               "--duration", str(DURATION), "--seed", "3"])
+    assert rc == 0
+    assert sorted(os.listdir(out)) == ["cube-0.h5", "slab-0.h5"]
+    it = read_interaction(str(out / "cube-0.h5"))
+    assert it.name == "cube" and it.images.shape == (15, 64, 64)
+    assert np.linalg.norm(it.forces[5:], axis=1).mean() > 0.5 * 0.3 * 0.4 * 9.81
+    # bad input: one line, exit 2
+    assert main(["simulate", "--objects", str(tmp_path / "none.json"), "--out", str(out)]) == 2
+    assert "vtcm: error: --objects: no such file" in capsys.readouterr().err
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"objects": [{"name": "a", "shape": {"type": "box",
+                                            "half_extents": [0.1, 0.1, 0.1]}, "mass": -1}]}))
+    assert main(["simulate", "--objects", str(bad), "--out", str(out)]) == 2
+    assert "objects[0].mass: must be > 0" in capsys.readouterr().err
