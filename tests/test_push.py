@@ -162,6 +162,18 @@ def test_contact_tracked_until_the_pusher_slides_off(shape):
         assert not in_contact[k:].any()
 
 
+def test_contact_on_the_cross_section_at_the_pusher_height():
+    # an ellipsoid (eps1 = eps2 = 1) of radius 4 cm: at z = 2 cm the section radius is 3.46 cm
+    sphere = (1.0, 1.0, 0.04, 0.04, 0.04)
+    params = push.make_params(sphere, contact_z=0.02)
+    rs = np.sqrt(0.04**2 - 0.02**2)
+    _, rc, n, gap = push.contact_frame(params, jnp.zeros(3), jnp.array([-0.05, 0.0]))
+    np.testing.assert_allclose(np.asarray(rc), [-rs, 0.0], atol=1e-6)
+    np.testing.assert_allclose(float(gap), 0.05 - rs, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(n), [1.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(float(params.c), 2 * 0.04 / 3, rtol=1e-3)  # footprint pressure
+
+
 def test_force_pusher_frame_is_the_world_force_rotated():
     cps, dirs = push.candidate_pushes(BOX, (0.0, 0.0, 0.0), 4)
     params = push.make_params(BOX)

@@ -53,6 +53,7 @@ class PushParams(NamedTuple):
     g: jax.Array  # [] gravity, m/s^2
     contact_tol: jax.Array  # [] contact tolerance on the radial gap, m
     contact_gain: jax.Array  # [] fraction of the normal gap closed per step (0: none)
+    contact_z: jax.Array  # [] object-frame height of the pusher contact, m (0: the footprint)
 
 
 class StepOut(NamedTuple):
@@ -70,16 +71,19 @@ class Rollout(NamedTuple):
 
 
 def make_params(beta, *, mu=0.3, mu_r=0.5, g=9.81, contact_tol=CONTACT_TOL,
-                contact_gain=1.0) -> PushParams:
+                contact_gain=1.0, contact_z=0.0) -> PushParams:
     """Parameters for shape ``beta [5]``; ``c`` from :func:`superquadric.friction_moment_ratio`.
 
+    ``c`` uses the footprint (uniform pressure on the z = 0 section, A14 default).
     ``contact_gain`` (see :func:`step`) is 1 by default; 0 gives METHOD.md Sec. 4 verbatim.
+    ``contact_z`` is the pusher's height in the object frame (m) when it is known: contact is
+    then found on the cross-section at that height (METHOD.md Sec. 4), else on the footprint.
     """
     f = lambda a: jnp.asarray(a, dtype=jnp.float32)
     beta = f(beta)
     _, ax, ay = sq.cross_section(beta, 0.0)
     c = sq.friction_moment_ratio(beta[1], ax, ay)
-    return PushParams(beta, c, f(mu), f(mu_r), f(g), f(contact_tol), f(contact_gain))
+    return PushParams(beta, c, f(mu), f(mu_r), f(g), f(contact_tol), f(contact_gain), f(contact_z))
 
 
 def _cross(a, b):
@@ -126,7 +130,7 @@ def footprint_normal(r, eps2, ax, ay):
 
 def contact_frame(params: PushParams, pose, pusher_pos):
     """Object-frame ``(r [2] pusher, r_c [2] contact point, n [2] inward normal, gap [] m)``."""
-    e2, ax, ay = sq.cross_section(params.beta, 0.0)
+    e2, ax, ay = sq.cross_section(params.beta, params.contact_z)
     R = _rot(pose[2])
     r = R.T @ (pusher_pos - pose[:2])
     rc = sq.footprint_project(r, e2, ax, ay)
