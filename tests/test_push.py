@@ -105,8 +105,12 @@ def test_force_obeys_limit_surface_and_friction_cone(shape, rng):
         tau = p[0] * f[1] - p[1] * f[0]
         # the wrench lies on the ellipsoidal limit surface
         np.testing.assert_allclose(f @ f / f_max**2 + tau**2 / (c * f_max) ** 2, 1.0, rtol=1e-3)
+        # the contact point moves with the pusher along the normal (no penetration, no gap)
+        v_c = out.pose[:2] / 0.1 + out.pose[2] / 0.1 * np.array([-p[1], p[0]])
+        np.testing.assert_allclose(v_c @ n_in, u @ n_in, rtol=1e-4, atol=1e-7)
         cone = np.arccos(np.clip(f @ n_in / np.linalg.norm(f), -1, 1))
         if int(out.mode) == push.STICKING:
+            np.testing.assert_allclose(v_c, u, atol=1e-6)
             assert cone <= np.arctan(mu_r) + 1e-4
             # contact velocity = v_p and f = M^-1 v_p up to scale, M = c^2 I + r_perp r_perp^T
             rp = np.array([-p[1], p[0]])
