@@ -92,6 +92,7 @@ def test_force_obeys_limit_surface_and_friction_cone(shape, rng):
     mu_r, mass, mu = 0.5, 0.7, 0.3
     f_max = mu * mass * G
     e2, ax, ay = shape[1], shape[2], shape[3]
+    seen = set()
     for _ in range(12):
         phi = rng.uniform(-np.pi, np.pi)
         rho = float(sq.footprint_radius(phi, e2, ax, ay))
@@ -109,6 +110,7 @@ def test_force_obeys_limit_surface_and_friction_cone(shape, rng):
         v_c = out.pose[:2] / 0.1 + out.pose[2] / 0.1 * np.array([-p[1], p[0]])
         np.testing.assert_allclose(v_c @ n_in, u @ n_in, rtol=1e-4, atol=1e-7)
         cone = np.arccos(np.clip(f @ n_in / np.linalg.norm(f), -1, 1))
+        seen.add(int(out.mode) == push.STICKING)
         if int(out.mode) == push.STICKING:
             np.testing.assert_allclose(v_c, u, atol=1e-6)
             assert cone <= np.arctan(mu_r) + 1e-4
@@ -119,6 +121,11 @@ def test_force_obeys_limit_surface_and_friction_cone(shape, rng):
         else:
             assert int(out.mode) in (push.SLIDING_LEFT, push.SLIDING_RIGHT)
             np.testing.assert_allclose(cone, np.arctan(mu_r), atol=1e-4)  # on the cone's edge
+            # Coulomb: the tangential force on the object points along the pusher's slip
+            slip = u - v_c
+            f_t = f - (f @ n_in) * n_in
+            assert np.linalg.norm(slip) > 1e-5 and f_t @ slip > 0
+    assert seen == {True, False}  # both regimes were exercised
 
 
 def test_twist_moves_contact_point_with_the_pusher_when_sticking():
