@@ -129,10 +129,15 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--ref-renders", type=int, default=20, help="renders timed for numpy_loop")
     ap.add_argument("--quick", action="store_true", help="sizes 1,10, fewer repeats")
+    ap.add_argument("--plain-vmap", action="store_true",
+                    help="ablation: let vmap batch the hard renderer's scatters (no flattening)")
     a = ap.parse_args()
+    if a.plain_vmap:  # replace the flattening scatter by the plain one
+        render._binned = lambda op, nbins, init, dtype: (
+            lambda idx, vals: getattr(jnp.full(nbins, init, dtype).at[idx], op)(vals, mode="drop"))
     sizes = [1, 10] if a.quick else [int(s) for s in a.sizes.split(",")]
     C, N = a.sigma_points, a.points
-    b = Bench("render")
+    b = Bench("render-plain-vmap" if a.plain_vmap else "render")
     gpu = jax.default_backend() != "cpu"
     chunk = a.chunk or (100 if gpu else 1)
     lim = device_limits(b, big=gpu)

@@ -18,18 +18,17 @@ Two renderers, both written for one pose and vmapped over sigma points / interac
   interactions become one flat scatter (a custom vmap rule). In depth mode the encoding
   decreases with Z, so the nearest point's value is a scatter-max of the encoded values (done
   on their int32 bit patterns, which order like the non-negative floats and use native integer
-  atomics on GPUs).
-  In luminance mode a scatter-min of Z is followed by a scatter-min of the point index among
-  the points at that depth (first index wins ties), then a gather of ``g``. No useful gradient.
+  atomics on GPUs); this equals the paper's scatter-min of Z followed by the encoding. In
+  luminance mode a scatter-min of Z is followed by a scatter-min of the point index among the
+  points at that depth (first index wins ties), then a gather of ``g``. No useful gradient.
 * :func:`render_soft`, softmax splatting (Niklaus & Liu 2020): each point spreads over a
-  ``(2 radius + 1)^2`` pixel window with a Gaussian (width ``sigma_px``, truncated to be
-  continuous at the window's edge) or bilinear kernel,
-  weighted by ``exp(-beta_z (Z_k - Z_ref(q)))`` with ``Z_ref(q)`` the nearest depth with a
-  non-zero kernel at pixel q (a stop-gradient scatter-min, for numerical range only; it
-  cancels in the ratio),
-  ``I = sum w g / (sum w + eps)``, ``alpha = 1 - prod(1 - o kernel)``,
+  ``(2 radius + 1)^2`` pixel window with a Gaussian (width ``sigma_px``, truncated to stay
+  continuous at the window's edge) or bilinear kernel, weighted by
+  ``exp(-beta_z (Z_k - Z_ref(q)))`` with ``Z_ref(q)`` the nearest depth with a non-zero kernel
+  at pixel q (a stop-gradient scatter-min that only keeps exp() in range; it cancels in the
+  ratio): ``I = sum w g / (sum w + eps)``, ``alpha = 1 - prod(1 - o kernel)``,
   ``out = alpha I + (1 - alpha) b`` with ``b = 0``. Differentiable in pose, cloud and
-  :class:`SoftParams`; large ``beta_z`` approaches the z-buffer.
+  :class:`SoftParams`; a large ``beta_z`` approaches the z-buffer.
 
 Points with ``Z <= z_near``, projecting outside the image, or masked out (padded clouds) are
 dropped.
