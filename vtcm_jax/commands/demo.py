@@ -1,0 +1,125 @@
+"""``vtcm demo``: the whole framework on the built-in object set, with the paper's figures."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+from vtcm_jax.errors import InputError
+
+_HELP = """\
+Run predictive cross-modal exploration end to end (the paper's Fig. 2): for every object of the
+set, in MuJoCo MJX on this machine, take three initial views, fit a superquadric (EMS), predict
+a mass prior with the CM-GP, choose a push on the fitted boundary (25 mm/s for 5 s), push, infer
+pose and mass with the dual filter (C = 100 sigma points, 64x64 depth images + 2-D forces every
+0.1 s), compute the surprise and add the point to the GP's dataset when surprise >= 1; and the
+paper's two baselines: the flat prior N(0.5, 0.25^2) kg and a GP trained on every point.
+
+Writes to --out: summary.json (per object in visiting order: name, gt_mass, prior_mean,
+prior_std, final_mass_cm, final_mass_flat, t_converge_cm, t_converge_flat [s until the estimate
+stays within 10 % of the truth, null if never], surprise, added; overall: mse_final_cm,
+mse_final_flat [kg^2], gp_mse_surprise, gp_mse_all [one per interaction], data_used_fraction,
+seconds), cmgp.json (the surprise GP's dataset, used by `vtcm estimate --prior cm`), and
+fig5_mass_mse.png, fig6_cmgp.png (6a-c), fig7_cmgp_scale.png.
+--orders K also runs K random object orders as one batched computation and reports the spread
+of the CM-GP MSE after 15 interactions and of the data used (the paper's open question).
+Units: m, kg, N, s.
+"""
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("demo", help="run the framework end to end on paper30 (MJX, CPU)",
+                              description=_HELP,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default="vtcm_demo", metavar="DIR", help="output folder (default vtcm_demo)")
+    p.add_argument("--objects", default="paper30", metavar="paper30|SPEC.json")
+    p.add_argument("--seed", type=int, default=0, help="seed of poses, pushes and noise (default 0)")
+    p.add_argument("--orders", type=int, default=0, metavar="K",
+                   help="also run K random object orders at once (default 0: off)")
+    p.add_argument("--sigma-points", type=int, default=100, help="C (default 100)")
+    p.add_argument("--force-noise", type=float, default=0.3, metavar="N",
+                   help="std of the simulated force sensor noise, N (default 0.3)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    if args.orders < 0:
+        raise InputError("--orders: must be >= 0")
+    if args.sigma_points < 8:
+        raise InputError("--sigma-points: must be >= 8")
+    if not args.force_noise >= 0:
+        raise InputError("--force-noise: must be >= 0")
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        raise InputError(f"--out: {args.out} exists and is not a folder")
+    from vtcm_jax.sim.objects import load_objects
+
+    specs = load_objects(args.objects)
+    if len(specs) < 2:
+        raise InputError("--objects: the loop needs at least 2 objects")
+    os.makedirs(args.out, exist_ok=True)
+    t0 = time.time()
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from tqdm import tqdm
+
+    from vtcm_jax import explore as X
+    from vtcm_jax import filter as F
+    from vtcm_jax import report
+    from vtcm_jax.reestimate import save_gp_dataset, write_json_atomic
+
+    n = len(specs)
+    say = lambda msg: tqdm.write(msg, file=sys.stderr)
+    with tqdm(total=n, desc="look, fit, push (MJX)", unit="obj", file=sys.stderr) as bar:
+        prep = X.prepare(specs, seed=args.seed, sigma_force=args.force_noise, progress=bar.update)
+    say(f"scene done in {time.time() - t0:.0f} s")
+    params = F.default_params()
+    opts = F.FilterOptions(n_sigma=args.sigma_points)
+    cap = max(8, 1 << int(np.ceil(np.log2(n))))
+    key = jax.random.PRNGKey(args.seed)
+    k_flat, k_loop, k_orders = jax.random.split(key, 3)
+    with tqdm(total=2, desc="filter + lifelong CM-GP", unit="stage", file=sys.stderr) as bar:
+        flat = X.flat_baseline(prep.data, k_flat, params, options=opts)
+        jax.block_until_ready(flat)
+        bar.update()
+        hist, gp_s, gp_all = X.lifelong(prep.data, jnp.arange(n), k_loop, params, options=opts,
+                                        capacity=cap)
+        jax.block_until_ready(hist)
+        bar.update()
+    spread = None
+    if args.orders:
+        rng = np.random.default_rng(args.seed)
+        orders = jnp.asarray(np.stack([rng.permutation(n) for _ in range(args.orders)]))
+        with tqdm(total=1, desc=f"{args.orders} orders (batched)", file=sys.stderr) as bar:
+            hk, _, _ = X.lifelong_orders(prep.data, orders, jax.random.split(k_orders, args.orders),
+                                         params, options=opts, capacity=cap)
+            jax.block_until_ready(hk)
+            bar.update()
+        spread = report.order_spread(hk)
+    seconds = time.time() - t0
+    doc = report.summary(prep.names, prep.data.gt_mass, hist, flat.means[:, :, 3],
+                         flat.covs[:, :, 3, 3], prep.dt, seconds, orders=spread)
+    write_json_atomic(os.path.join(args.out, "summary.json"), doc)
+    keep = np.asarray(gp_s.mask)
+    save_gp_dataset(os.path.join(args.out, "cmgp.json"), np.asarray(gp_s.X)[keep],
+                    np.asarray(gp_s.y)[keep], extra={"note": "surprise CM-GP dataset from vtcm demo"})
+    figs = report.figures(args.out, prep.data.gt_mass, hist, flat.means[:, :, 3], prep.dt, gp_s,
+                          gp_all)
+    print(f"{n} objects in {seconds:.0f} s -> {args.out}/summary.json, " +
+          ", ".join(os.path.basename(f) for f in figs))
+    print(f"final mass MSE: with CM {doc['mse_final_cm']:.4g} kg^2, flat {doc['mse_final_flat']:.4g} kg^2; "
+          f"mean time to 10 %: with CM {doc['mean_t_converge_cm']:.2f} s, flat "
+          f"{doc['mean_t_converge_flat']:.2f} s")
+    j = min(15, n) - 1
+    print(f"CM-GP MSE after {j + 1} interactions: surprise {doc['gp_mse_surprise'][j]:.4g}, "
+          f"all points {doc['gp_mse_all'][j]:.4g}; data used {100 * doc['data_used_fraction']:.0f} %")
+    if spread:
+        g = spread["gp_mse_surprise"]
+        print(f"{spread['K']} orders: CM-GP MSE after {spread['after_interactions']} interactions "
+              f"{g['mean']:.4g} +- {g['std']:.4g} (min {g['min']:.4g}, max {g['max']:.4g}); data used "
+              f"{100 * spread['data_used_fraction']['mean']:.0f} +- "
+              f"{100 * spread['data_used_fraction']['std']:.0f} %")
+    return 0

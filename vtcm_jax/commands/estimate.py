@@ -1,0 +1,99 @@
+"""``vtcm estimate``: batch re-estimation of logged interactions."""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import os
+import sys
+
+from vtcm_jax.errors import InputError
+
+_HELP = """\
+Re-estimate the mass (kg) of logged pushes (HDF5 files written by `vtcm simulate` or a robot,
+schema vtcm_jax.logs) with the dual filter, all files of a chunk in one batched, jitted call
+(on the GPU when JAX sees one; sharded over all local devices when there are several).
+
+For each log: the initial cloud is fitted with EMS (superquadric, m), the push model uses the
+logged frictions, the renderer the logged observation camera, and the filter the logged 64x64
+depth images and 2-D forces (N, world frame, pusher on object) at the logged dt (s).
+
+--prior: flat   the paper's N(0.5 kg, (0.25 kg)^2)
+         cm     the CM-GP dataset written by `vtcm demo` (DEMO_OUT/cmgp.json, see --gp)
+         FILE   a JSON file: {"mass_mean": kg, "mass_std": kg}, or a CM-GP dataset
+                {"X": [[eps1, eps2, ax, ay, az], ...], "y": [kg, ...]}
+Output (--out, JSON, written atomically after each chunk; rerunning skips finished ids):
+  {"results": {id: {id, file, mass_mean, mass_std, mass_trajectory [T+1], gt_mass?, ...}},
+   "errors": {id: message}}
+A file that cannot be read is reported by name on stderr and under "errors"; the batch goes on.
+Exit code 0 if every file was estimated, 1 if some failed, 2 on bad arguments.
+"""
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("estimate", help="batch re-estimation of logged interactions",
+                              description=_HELP,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("logs", nargs="+", metavar="LOG_OR_DIR", help=".h5 files or folders of them")
+    p.add_argument("--prior", default="flat", metavar="flat|cm|FILE")
+    p.add_argument("--gp", default=os.path.join("vtcm_demo", "cmgp.json"),
+                   help="CM-GP dataset used by --prior cm (default vtcm_demo/cmgp.json)")
+    p.add_argument("--out", default="results.json", help="results file (default results.json)")
+    p.add_argument("--chunk", type=int, default=None,
+                   help="interactions per batched call (default 32 on CPU, 1024 on GPU)")
+    p.add_argument("--sigma-points", type=int, default=100, help="C (default 100)")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=run)
+
+
+def _collect(items) -> list[str]:
+    paths = []
+    for it in items:
+        if os.path.isdir(it):
+            paths += sorted(glob.glob(os.path.join(it, "*.h5")))
+        elif os.path.exists(it):
+            paths.append(it)
+        else:
+            raise InputError(f"{it}: no such file or folder")
+    if not paths:
+        raise InputError("no .h5 logs found in " + ", ".join(items))
+    return paths
+
+
+def run(args) -> int:
+    if args.chunk is not None and args.chunk < 1:
+        raise InputError("--chunk: must be >= 1")
+    if args.sigma_points < 8:
+        raise InputError("--sigma-points: must be >= 8")
+    paths = _collect(args.logs)
+
+    import jax
+    from tqdm import tqdm
+
+    from vtcm_jax import filter as F
+    from vtcm_jax.reestimate import load_prior, reestimate
+
+    prior = load_prior(args.prior, default_gp=args.gp)
+    chunk = args.chunk or (1024 if jax.default_backend() == "gpu" else 32)
+    chunk = min(chunk, len(paths))
+    failed = []
+
+    def on_error(path, msg):
+        failed.append(path)
+        tqdm.write(f"vtcm: skipped {msg if msg.startswith(path) else f'{path}: {msg}'}",
+                   file=sys.stderr)
+
+    with tqdm(total=len(paths), desc="estimate", unit="log", file=sys.stderr) as bar:
+        doc = reestimate(paths, prior=prior, out=args.out, chunk=chunk, seed=args.seed,
+                         options=F.FilterOptions(n_sigma=args.sigma_points),
+                         progress=bar.update, on_error=on_error)
+    res = doc["results"]
+    print(f"{len(res)} interactions estimated, {len(doc['errors'])} failed -> {args.out}")
+    gts = [(r["mass_mean"], r["gt_mass"]) for r in res.values() if "gt_mass" in r]
+    if gts:
+        import numpy as np
+
+        m, g = np.array(gts).T
+        print(f"mass error vs ground truth: median {np.median(np.abs(m - g) / g) * 100:.1f} %, "
+              f"MSE {np.mean((m - g) ** 2):.4g} kg^2")
+    return 1 if doc["errors"] else 0

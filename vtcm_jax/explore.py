@@ -1,0 +1,234 @@
+"""The lifelong predictive cross-modal exploration loop (the paper's Fig. 2 and Sec. III).
+
+For each object of a sequence: the CM-GP predicts a mass prior from the fitted superquadric, the
+dual filter infers the mass during the push with that prior, the surprise of the result under
+the prior decides whether ``(shape, mass)`` joins the GP's dataset, and the GP is refitted. Two
+baselines run alongside: the flat prior N(0.5, 0.25^2) (no cross-modal prior) and a GP that is
+given every result (no surprise; trained on the same filter estimates).
+
+Only the GP makes the loop sequential. Everything per object that does not depend on the GP
+(the three initial views, the shape fit, the push, the flat-prior filter) is batched over all
+objects beforehand; the sequential part is one jitted ``lax.scan`` over the order of objects,
+and ``vmap`` of it runs several random orders at once (``vtcm demo --orders K``, the paper's
+open question of order sensitivity).
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vtcm_jax import cmgp
+from vtcm_jax import filter as F
+from vtcm_jax import surprise as surprise_mod
+from vtcm_jax.surprise import ALPHA
+from vtcm_jax.estimator import InteractionModel, estimate
+
+TOLERANCE = 0.10  # "converged" = within 10 % of the truth
+
+
+class LoopData(NamedTuple):
+    """Per-object inputs of the loop, batched over objects on axis 0 (natural order)."""
+
+    beta: jax.Array  # [n, 5] fitted canonical superquadrics (the GP's inputs)
+    gt_mass: jax.Array  # [n] kg (for evaluation only; the loop never reads it)
+    model: InteractionModel  # [n] process/observation-model inputs
+    obs: F.Observations  # [n] observations of the push
+    pose0: jax.Array  # [n, 3] fitted initial pose
+
+
+class LoopHistory(NamedTuple):
+    """What happened at each interaction, in the order the objects were met."""
+
+    order: jax.Array  # [n] object index of each interaction
+    prior_mean: jax.Array  # [n] CM-GP prior mean, kg
+    prior_var: jax.Array  # [n] kg^2
+    mass_mean: jax.Array  # [n, T+1] filter mass mean over the push (index 0: prior)
+    mass_var: jax.Array  # [n, T+1]
+    surprise: jax.Array  # [n]
+    added: jax.Array  # [n] bool
+    gp_mse_surprise: jax.Array  # [n] MSE of the surprise GP over all objects, after the step
+    gp_mse_all: jax.Array  # [n] the same for the GP given every point
+    data_used: jax.Array  # [n] points in the surprise GP / points seen so far
+
+
+def prior_belief(pose0, mean, var, *, pose_var=(1e-6, 1e-6, 1e-4)) -> F.Belief:
+    """Joint belief for one object from its pose and a mass prior (jit-friendly)."""
+    m = jnp.concatenate([pose0, jnp.reshape(mean, (1,))])
+    d = jnp.concatenate([jnp.asarray(pose_var, pose0.dtype), jnp.reshape(var, (1,))])
+    return F.Belief(m.astype(jnp.float32), jnp.diag(d).astype(jnp.float32))
+
+
+def _gp_mse(gp, beta, gt):
+    mu, _ = cmgp._predict(gp, beta, True, cmgp.SIGMA_MIN, cmgp.M_MIN)
+    return jnp.mean((mu - gt) ** 2)
+
+
+@partial(jax.jit, static_argnames=("options", "capacity", "gp_steps", "form"))
+def lifelong(data: LoopData, order, key, params: F.FilterParams, *, alpha=ALPHA,
+             options: F.FilterOptions = F.FilterOptions(), capacity: int = cmgp.CAPACITY,
+             gp_steps: int = 60, form: str = "mahalanobis"):
+    """Run the loop over ``order [n]`` (object indices) as one ``lax.scan``; vmappable.
+
+    Returns ``(LoopHistory, final surprise GP, final all-points GP)``.
+    """
+    n = order.shape[0]
+    gp0 = cmgp.empty(capacity)
+    bounds = cmgp.Bounds()
+    keys = jax.random.split(key, n)
+
+    def body(carry, xs):
+        gp_s, gp_all, seen = carry
+        i, k = xs
+        beta = data.beta[i]
+        mean0, var0 = cmgp._predict(gp_s, beta[None], True, cmgp.SIGMA_MIN, cmgp.M_MIN)
+        mean0, var0 = mean0[0], var0[0]
+        take = lambda tree: jax.tree.map(lambda a: a[i], tree)
+        res = estimate(prior_belief(data.pose0[i], mean0, var0), take(data.obs), take(data.model),
+                       params, key=k, options=options)
+        mu_h = res.means[-1, 3]
+        s = surprise_mod.surprise(mu_h, mean0, var0, form=form)
+        added = (s >= alpha) | (seen == 0)  # the first object is always added (A9)
+        gp_s = jax.lax.cond(added, lambda g: cmgp._add(g, beta, mu_h), lambda g: g, gp_s)
+        gp_s = cmgp._refit(gp_s, None, bounds, n_steps=gp_steps)
+        gp_all = cmgp._refit(cmgp._add(gp_all, beta, mu_h), None, bounds, n_steps=gp_steps)
+        seen = seen + 1
+        out = dict(prior_mean=mean0, prior_var=var0, mass_mean=res.means[:, 3],
+                   mass_var=res.covs[:, 3, 3], surprise=s, added=added,
+                   gp_mse_surprise=_gp_mse(gp_s, data.beta, data.gt_mass),
+                   gp_mse_all=_gp_mse(gp_all, data.beta, data.gt_mass),
+                   data_used=gp_s.n / seen)
+        return (gp_s, gp_all, seen), out
+
+    (gp_s, gp_all, _), out = jax.lax.scan(body, (gp0, gp0, jnp.int32(0)), (order, keys))
+    return LoopHistory(order=order, **out), gp_s, gp_all
+
+
+def lifelong_orders(data: LoopData, orders, keys, params: F.FilterParams, **kw):
+    """``K`` orders at once: ``vmap`` of :func:`lifelong` over ``orders [K, n]``, ``keys [K]``."""
+    return jax.vmap(lambda o, k: lifelong(data, o, k, params, **kw))(orders, keys)
+
+
+def flat_baseline(data: LoopData, key, params: F.FilterParams, *,
+                  options: F.FilterOptions = F.FilterOptions()):
+    """The paper's "without CM" baseline for every object in one batched call."""
+    n = data.beta.shape[0]
+    prior = jax.vmap(lambda p: prior_belief(p, jnp.float32(cmgp.PRIOR_MEAN),
+                                            jnp.float32(cmgp.PRIOR_VAR)))(data.pose0)
+    from vtcm_jax.estimator import estimate_batch
+
+    return estimate_batch(prior, data.obs, data.model, params, keys=jax.random.split(key, n),
+                          options=options)
+
+
+def converge_time(mass_mean, gt, dt, *, tol: float = TOLERANCE):
+    """Seconds until the estimate stays within ``tol`` of the truth; NaN if it never does.
+
+    ``mass_mean [..., T+1]`` (index 0 is the prior, time 0), ``gt [...]``. NumPy.
+    """
+    m = np.asarray(mass_mean)
+    ok = np.abs(m - np.asarray(gt)[..., None]) <= tol * np.asarray(gt)[..., None]
+    T1 = m.shape[-1]
+    rev_first_bad = np.argmax(~ok[..., ::-1], axis=-1)  # 0 if the last one is bad
+    last_bad = np.where(ok.all(axis=-1), -1, T1 - 1 - rev_first_bad)
+    t = (last_bad + 1) * dt
+    return np.where(last_bad == T1 - 1, np.nan, t)
+
+
+# ----------------------------------------------------------------------------- the scene side
+class Prepared(NamedTuple):
+    """Everything the loop needs from the scene, plus what the report shows."""
+
+    data: LoopData
+    names: list
+    fits: object  # batched SuperquadricFit
+    true_poses: np.ndarray  # [n, T+1, 3]
+    dt: float
+
+
+def _initial_clouds(specs, pose0s, key, n_points: int):
+    """The three initial views of every object at rest (MuJoCo ray casting), fused into clouds."""
+    from vtcm_jax import camera as cam_mod
+    from vtcm_jax.sim import rollout
+
+    clouds = [None] * len(specs)
+    for idx, group in rollout.group_objects(specs):  # one compiled program per object type
+        views = [cam_mod.initial_view_cameras(tuple(pose0s[i][:2])) for i in idx]
+        cams = rollout.stack_cameras([rollout.stack_cameras(v) for v in views])
+        far = np.array([0.6, 0.6])  # the pusher waits out of every view
+        qpos0 = jnp.asarray([np.concatenate([pose0s[i][:2], [0.0], pose0s[i][2:3], far, [0.0]])
+                             for i in idx], jnp.float32)
+        depth = np.asarray(rollout.initial_views(group, jnp.arange(len(idx)), qpos0, cams))
+        for j, i in enumerate(idx):
+            clouds[i] = rollout.views_to_cloud(depth[j], views[j], n_points=n_points,
+                                               key=jax.random.fold_in(key, i))
+    return clouds
+
+
+def choose_push(fit_beta, pose0, key, n_candidates: int = 64):
+    """The push affordance on the *fitted* superquadric: a boundary point near an end of the
+    long axis (seeded), pushed along its inward normal. Returns (contact [2], direction [2])."""
+    from vtcm_jax import push as push_model
+
+    pts, dirs = push_model.candidate_pushes(jnp.asarray(fit_beta), jnp.asarray(pose0), n_candidates)
+    k1, k2 = jax.random.split(key)
+    base = int(jax.random.bernoulli(k1)) * (n_candidates // 2)
+    j = (base + int(jax.random.randint(k2, (), -2, 3))) % n_candidates
+    return np.asarray(pts[j]), np.asarray(dirs[j])
+
+
+def prepare(specs, *, seed: int = 0, n_points: int = 2048, sigma_force: float = 0.3,
+            sigma_depth: float = 0.001, progress=None) -> Prepared:
+    """Look at, fit and push every object in the MJX scene; return the loop's inputs.
+
+    Per object: a seeded random yaw at the table centre, three initial views fused into PC_0,
+    a batched EMS fit of all clouds, a push chosen on the fitted boundary, then the pushes in MJX
+    (batched per object type) with 64 x 64 ray-cast observations and the pad's force reading
+    (Gaussian sensor noise ``sigma_force`` N, ``sigma_depth`` m).
+    """
+    from vtcm_jax import push as push_model
+    from vtcm_jax.pointcloud import pad_clouds
+    from vtcm_jax.reestimate import _cloud
+    from vtcm_jax.shape import fit_superquadrics
+    from vtcm_jax.sim import dataset
+    from vtcm_jax.sim.scene import PUSHER_RADIUS
+
+    key = jax.random.PRNGKey(seed)
+    k_cloud, k_push, k_sim = jax.random.split(key, 3)
+    rng = np.random.default_rng(seed)
+    pose0s = [np.array([0.0, 0.0, rng.uniform(-np.pi, np.pi)]) for _ in specs]
+    clouds = _initial_clouds(specs, pose0s, k_cloud, n_points)
+    pts, mask = pad_clouds(clouds, capacity=max(64, 1 << int(np.ceil(np.log2(n_points)))))
+    fits = fit_superquadrics(pts, mask)
+    betas = np.asarray(fits.beta)
+    fit_pose = np.stack([np.asarray(fits.translation)[:, 0], np.asarray(fits.translation)[:, 1],
+                         np.asarray(fits.yaw)], 1).astype(np.float32)
+    pushes = []
+    for i in range(len(specs)):
+        c, d = choose_push(betas[i], fit_pose[i], jax.random.fold_in(k_push, i))
+        pushes.append(dataset.Push(i, 0, pose0s[i], c, d / np.linalg.norm(d)))
+    records = [None] * len(specs)
+    for p, inter in dataset.run_pushes(specs, pushes, key=k_sim, sigma_force=sigma_force,
+                                       sigma_depth=sigma_depth, batch=min(32, len(specs)),
+                                       progress=progress):
+        records[p.obj] = inter
+    models, obss = [], []
+    for i, it in enumerate(records):  # host-side packing per object
+        d = np.asarray(it.direction, np.float32)
+        path = np.asarray(it.pusher, np.float32)[:, :2] + PUSHER_RADIUS * d
+        cloud, cmask = _cloud(clouds[i], n_points, rng)
+        pp = push_model.make_params(betas[i], mu=it.friction, mu_r=it.mu_r)
+        models.append(InteractionModel(pp, jnp.asarray(path), jnp.asarray(d * it.speed),
+                                       jnp.float32(it.dt), jnp.asarray(cloud), jnp.asarray(cmask),
+                                       jnp.asarray(fit_pose[i]),
+                                       it.cameras["observation"].to_camera()))
+        obss.append(F.make_observations(it.images, it.forces))
+    stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)
+    data = LoopData(jnp.asarray(betas), jnp.asarray([s.mass for s in specs], jnp.float32),
+                    stack(models), stack(obss), jnp.asarray(fit_pose))
+    return Prepared(data, [s.name for s in specs], fits,
+                    np.stack([it.poses for it in records]), float(records[0].dt))
