@@ -168,3 +168,22 @@ def test_cli_simulate(sim, tmp_path, capsys):
                                             "half_extents": [0.1, 0.1, 0.1]}, "mass": -1}]}))
     assert main(["simulate", "--objects", str(bad), "--out", str(out)]) == 2
     assert "objects[0].mass: must be > 0" in capsys.readouterr().err
+
+
+def test_cloud_noise_uses_the_key(sim):
+    specs, pushes, inters = sim
+    it = inters[0]
+    cams = [it.cameras[n].to_camera() for n in ("view0", "view1", "view2")]
+    k = jax.random.key(7)
+    a = rollout.views_to_cloud(it.view_depth, cams, key=k, sigma_depth=1e-3)
+    b = rollout.views_to_cloud(it.view_depth, cams, key=k, sigma_depth=1e-3)
+    c = rollout.views_to_cloud(it.view_depth, cams, key=jax.random.key(8), sigma_depth=1e-3)
+    clean = rollout.views_to_cloud(it.view_depth, cams, key=k)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+    # same pixels and subsample (the subsampling key is split the same way): the points move
+    # along their rays by about sigma * |ray| / Z, a few tenths of a mm to a mm
+    d = np.linalg.norm(a - clean, axis=1)
+    assert len(a) == len(clean) and 0.5e-3 < d.mean() < 2e-3
+    with pytest.raises(ValueError, match="needs a PRNG key"):
+        rollout.views_to_cloud(it.view_depth, cams, sigma_depth=1e-3)
