@@ -20,7 +20,7 @@ def _yaw(th):
 
 
 def _radial(x, p, z_table):
-    """Radial distances of world points x [N, 3] for params p = (e1, e2, ax, ay, az, yaw, tx, ty)."""
+    """Radial distances of world points x [N, 3]; p = (e1, e2, ax, ay, az, yaw, tx, ty)."""
     e1, e2, ax, ay, az, yaw, tx, ty = p
     t = np.array([tx, ty, z_table + az])
     xc = (x - t) @ _yaw(yaw)

@@ -90,7 +90,7 @@ def _table_depth(cam):
 
 def test_backprojection_and_fusion_of_three_views():
     cams = camera.initial_view_cameras(height=24, width=32)
-    depths, truth = zip(*(_table_depth(c) for c in cams))
+    depths, truth = zip(*(_table_depth(c) for c in cams), strict=True)
     depths = [d.copy() for d in depths]
     depths[0][:3] = np.nan  # no return on some pixels
     fused = pointcloud.fuse_views(cams, depths)

@@ -105,7 +105,8 @@ def test_implicit_matches_numpy_and_surface_points_are_on_surface(rng):
     u = np.abs(x / beta[2:])
     want = (u[:, 0] ** (2 / beta[1]) + u[:, 1] ** (2 / beta[1])) ** (beta[1] / beta[0]) \
         + u[:, 2] ** (2 / beta[0])
-    got = jax.vmap(sq.implicit, (0, None))(jnp.asarray(x, jnp.float32), jnp.asarray(beta, jnp.float32))
+    b32 = jnp.asarray(beta, jnp.float32)
+    got = jax.vmap(sq.implicit, (0, None))(jnp.asarray(x, jnp.float32), b32)
     np.testing.assert_allclose(got, want, rtol=2e-4)
     p = sq.surface_grid(jnp.asarray(beta, jnp.float32), 17, 24).reshape(-1, 3)
     f = jax.vmap(sq.implicit, (0, None))(p, jnp.asarray(beta, jnp.float32))
@@ -119,7 +120,8 @@ def test_sample_footprint_boundary_equal_spacing(eps2, ax, ay):
     p = np.asarray(p, np.float64)
     seg = np.linalg.norm(np.diff(np.concatenate([p, p[:1]]), axis=0), axis=1)
     np.testing.assert_allclose(seg, seg.mean(), rtol=2e-2)
-    g = jax.vmap(sq.footprint_implicit, (0, None, None, None))(jnp.asarray(p, jnp.float32), eps2, ax, ay)
+    g = jax.vmap(sq.footprint_implicit, (0, None, None, None))(jnp.asarray(p, jnp.float32),
+                                                              eps2, ax, ay)
     np.testing.assert_allclose(g, 1.0, atol=1e-3)  # on the boundary
     np.testing.assert_allclose(np.linalg.norm(nrm, axis=1), 1.0, atol=1e-5)
     assert np.all(np.sum(np.asarray(nrm) * p, axis=1) > 0)  # outward

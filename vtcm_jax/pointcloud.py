@@ -83,7 +83,8 @@ def load_cloud(path: str) -> np.ndarray:
     except InputError:
         raise
     except Exception as e:  # any parser failure is a bad file, reported by name
-        raise InputError(f"{path}: not a point cloud ({type(e).__name__}: {e})".splitlines()[0]) from None
+        msg = f"{path}: not a point cloud ({type(e).__name__}: {e})".splitlines()[0]
+        raise InputError(msg) from None
     if a.ndim == 2 and a.shape[1] > 3 and ext != ".npy":
         a = a[:, :3]
     return validate_cloud(a, name=path)
@@ -154,7 +155,7 @@ def fuse_views(cameras, depths) -> np.ndarray:
     if len(cameras) != len(depths) or not cameras:
         raise InputError(f"fuse_views: {len(cameras)} cameras for {len(depths)} depth images")
     out = []
-    for cam, d in zip(cameras, depths):  # a handful of views, host side
+    for cam, d in zip(cameras, depths, strict=True):  # a handful of views, host side
         d = np.asarray(d, dtype=np.float32)
         if d.shape != (cam.height, cam.width):
             raise InputError(f"fuse_views: depth image of shape {d.shape}, camera is "

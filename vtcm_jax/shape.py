@@ -1,13 +1,16 @@
-"""Superquadric recovery from a point cloud by EMS (Liu, Wu, Ruan & Chirikjian 2022), batched in JAX.
+"""Superquadric recovery from a point cloud by EMS (Liu, Wu, Ruan & Chirikjian 2022), batched.
 
 METHOD.md Sec. 2. Each point is an outlier with probability ``w0`` (uniform density ``p0 = 1/V``
 over the PCA bounding box, A7 default) or an inlier with Gaussian noise around the surface. The
 radial distance (A3 default) replaces the nearest-point distance. Every EM iteration is
 
 * E-step: inlier posteriors ``p_i`` from the radial distances ``d_i`` and ``sigma^2``;
-* M-step: a few warm-started L-BFGS steps (``optax.lbfgs``) on the weighted radial least squares
+* M-step: a few warm-started iterations on the weighted radial least squares
   ``J = sum_i p_i d_i^2`` (A4 default: no area term) over unconstrained parameters: exponents via
-  a sigmoid onto [0.1, 2], semi-axes via exp, yaw (or ZYX Euler angles) and a translation;
+  a sigmoid onto (0.1, 2), semi-axes via exp, yaw (or ZYX Euler angles) and a translation.
+  ``mstep="lm"`` (default): Levenberg-Marquardt with a forward-mode Jacobian, the least-squares
+  solver METHOD.md names; ``mstep="lbfgs"``: ``optax.lbfgs`` on J. At equal accuracy LM needs far
+  fewer evaluations (3 iterations per M-step against about 10 L-BFGS steps; 5x faster here);
 * ``sigma^2 = sum p d^2 / (3 sum p)``;
 * the similarity switch when the relative cost decrease falls under 0.1: axis-mismatch and
   duality candidates, ranked by their cost, all optimised at once (vmap) and the first in rank
@@ -29,6 +32,13 @@ per-cloud ``done`` mask inside one ``lax.while_loop``; a cloud stops when its me
 distance is below ``cost_tol``, or when (after 5 iterations, switches used up) its relative cost
 decrease is below ``rel_tol`` or its largest parameter change is below ``param_tol``. ``rel_tol``
 defaults to 1e-3 rather than the reference's 0.1: a few more cheap iterations buy accuracy.
+
+Initialisation: PCA of the rescaled cloud (yaw model: of its horizontal spread) for the rotation,
+each semi-axis the median |coordinate| along its axis, eps1 = eps2 = 1, ``sigma^2 = V^(1/3)/10``
+(reference; the yaw model starts at ``V^(1/3)/100``, see ``_init``).
+With the table prior, az starts at 0.75 x the median height above the plane: the cloud's top is
+unreliable under outliers above the object, and starting too tall can lock the radial distance
+into a box twice the height.
 
 Batching: :func:`fit_superquadrics` vmaps one jitted program over padded, masked clouds; the
 capacity is padded to the next power of two so that a new cloud size in the same bucket does not
@@ -103,7 +113,8 @@ class _Carry(NamedTuple):
 # ----------------------------------------------------------------------------- parameters
 # theta = (logit e1, logit e2, log ax, log ay, log az, rz, ry, rx, tx, ty, tz); R = Rz Ry Rx.
 def _euler_zyx(rz, ry, rx):
-    cz, sz, cy, sy, cx, sx = jnp.cos(rz), jnp.sin(rz), jnp.cos(ry), jnp.sin(ry), jnp.cos(rx), jnp.sin(rx)
+    cz, sz, cy, sy = jnp.cos(rz), jnp.sin(rz), jnp.cos(ry), jnp.sin(ry)
+    cx, sx = jnp.cos(rx), jnp.sin(rx)
     return jnp.stack([
         jnp.stack([cz * cy, cz * sy * sx - sz * cx, cz * sy * cx + sz * sx]),
         jnp.stack([sz * cy, sz * sy * sx + cz * cx, sz * sy * cx - cz * sx]),
@@ -160,7 +171,7 @@ def _posterior(d2, sigma2, log_outlier):
 
 # ----------------------------------------------------------------------------- M-step
 def _lbfgs(fun, theta0, steps: int):
-    """``steps`` L-BFGS iterations (optax, zoom line search) on the scalar ``fun`` from ``theta0``."""
+    """``steps`` L-BFGS iterations (optax, zoom line search) on the scalar ``fun``."""
     opt = optax.lbfgs(memory_size=8)
     value_and_grad = optax.value_and_grad_from_state(fun)
 
@@ -194,8 +205,8 @@ def _levenberg_marquardt(res, theta0, steps: int):
         new = theta + step
         new_cost = jnp.sum(res(new) ** 2)
         ok = jnp.isfinite(new_cost) & (new_cost < cost) & jnp.all(jnp.isfinite(new))
-        return (jnp.where(ok, new, theta), jnp.clip(jnp.where(ok, lam * 0.3, lam * 10.0), 1e-7, 1e7),
-                jnp.where(ok, new_cost, cost))
+        lam = jnp.clip(jnp.where(ok, lam * 0.3, lam * 10.0), 1e-7, 1e7)
+        return jnp.where(ok, new, theta), lam, jnp.where(ok, new_cost, cost)
 
     lam0 = jnp.asarray(1.0, theta0.dtype)  # cautious first step: the E-step weights are rough early
     theta, _, _ = jax.lax.fori_loop(0, steps, body, (theta0, lam0, jnp.sum(res(theta0) ** 2)))
@@ -221,7 +232,8 @@ def _cycle(beta, R, shift: int):
 
 
 def _dual_k(eps):
-    return jnp.where(eps <= 1.0, (1.0 - _SQRT2) * eps + _SQRT2, (_SQRT2 / 2 - 1.0) * eps + 2.0 - _SQRT2 / 2)
+    return jnp.where(eps <= 1.0, (1.0 - _SQRT2) * eps + _SQRT2,
+                     (_SQRT2 / 2 - 1.0) * eps + 2.0 - _SQRT2 / 2)
 
 
 def _duality(beta, R):
@@ -312,7 +324,10 @@ def _init(x, m, opts, table_z):
         t0 = t0.at[2].set(jnp.where(table_on, z_table + az_t, 0.0))
     a0 = jnp.maximum(a0, 1e-2)
     theta0 = _encode(jnp.concatenate([jnp.ones(2, x.dtype), a0]), R, t0)
-    sigma2 = vol ** (1.0 / 3.0) / 10.0
+    # reference: sigma^2 = V^(1/3) / 10. The yaw model's initial pose is much better (vertical
+    # axis, centre height from the table), and a 10x smaller start keeps outliers above the object
+    # from being absorbed in the first M-steps (measured on generated clouds; 6-DoF keeps /10)
+    sigma2 = vol ** (1.0 / 3.0) / (100.0 if opts.pose == "yaw" else 10.0)
     return xs, centre, s, theta0, sigma2, -jnp.log(vol), table_on, z_table
 
 
@@ -346,7 +361,8 @@ def _fit_one(x, m, w0, table_z, opts: _Options, rel_tol, cost_tol, param_tol):
             cands, valid = _candidates(theta, opts, table_on, z_table)
             c0 = jax.vmap(fun)(cands)
             order = jnp.argsort(jnp.where(valid, c0, jnp.inf))
-            opt_c = jax.vmap(lambda th: _minimise(dist, p, th, opts.switch_steps, opts.mstep))(cands)
+            opt_c = jax.vmap(
+                lambda th: _minimise(dist, p, th, opts.switch_steps, opts.mstep))(cands)
             cost_c = jax.vmap(fun)(opt_c)
             ok = valid & (cost_c < cost) & (cost_c < c.cost_prev) & jnp.isfinite(cost_c)
             ok_sorted = ok[order]
@@ -382,7 +398,8 @@ def _fit_one(x, m, w0, table_z, opts: _Options, rel_tol, cost_tol, param_tol):
     a = jnp.where(swap, beta[jnp.array([3, 2, 4])], beta[2:5])
     if opts.pose == "yaw":  # the SQ is symmetric under yaw + pi: report yaw in (-pi/2, pi/2]
         yaw = jnp.arctan2(R[1, 0], R[0, 0])
-        yaw = jnp.where(yaw > jnp.pi / 2, yaw - jnp.pi, jnp.where(yaw <= -jnp.pi / 2, yaw + jnp.pi, yaw))
+        yaw = jnp.where(yaw > jnp.pi / 2, yaw - jnp.pi,
+                        jnp.where(yaw <= -jnp.pi / 2, yaw + jnp.pi, yaw))
         R = sq.yaw_matrix(yaw)
     return SuperquadricFit(
         eps1=beta[0], eps2=beta[1], scale=a / s, rotation=R, translation=t / s + centre,
@@ -414,13 +431,18 @@ def _check_options(outlier_ratio, pose, table):
 
 def batched_fitter(*, outlier_ratio: float = 0.1, pose: str = "yaw", table: bool | str = "auto",
                    table_z: float = 0.0, max_iters: int = 20, max_switches: int = 3,
-                   mstep: str = "lm", inner_steps: int = 3, switch_steps: int = 5,
+                   mstep: str = "lm", inner_steps: int | None = None,
+                   switch_steps: int | None = None,
                    rel_tol: float = 1e-3, cost_tol: float = 1e-8, param_tol: float = 1e-4):
     """The batched fit as a jittable ``f(points [B, C, 3], mask [B, C]) -> SuperquadricFit`` on
     already padded, validated arrays (no host checks). Options as in :func:`fit_superquadrics`."""
     w0, table_s = _check_options(outlier_ratio, pose, table)
     if mstep not in ("lm", "lbfgs"):
         raise InputError(f"mstep: must be 'lm' or 'lbfgs', got {mstep!r}")
+    if inner_steps is None:  # budgets per M-step: LM converges in far fewer iterations
+        inner_steps = 3 if mstep == "lm" else 10
+    if switch_steps is None:
+        switch_steps = 5 if mstep == "lm" else 10
     opts = _Options(pose, table_s, int(max_iters), int(max_switches), int(inner_steps),
                     int(switch_steps), mstep)
     consts = tuple(jnp.asarray(v, jnp.float32) for v in (w0, table_z, rel_tol, cost_tol, param_tol))
@@ -440,7 +462,8 @@ def fit_superquadrics(points, mask=None, *, outlier_ratio: float = 0.1, pose: st
         it rests on the plane (``"auto"``, default); yaw model only.
       options: ``table_z`` (m, default 0), ``mstep`` (``"lm"``, default: Levenberg-Marquardt, or
         ``"lbfgs"``: optax L-BFGS), fixed budgets ``max_iters`` (20), ``max_switches`` (3),
-        ``inner_steps`` (3 M-step iterations), ``switch_steps`` (5 per candidate), and the stop
+        ``inner_steps`` (M-step iterations: 3 for LM, 10 for L-BFGS), ``switch_steps`` (per
+        candidate: 5 for LM, 10 for L-BFGS), and the stop
         tolerances ``rel_tol`` (1e-3), ``cost_tol`` (1e-8, mean weighted squared distance in the
         rescaled frame), ``param_tol`` (1e-4) (A6).
     Returns a :class:`SuperquadricFit` whose leaves have a leading ``[B]`` axis.
@@ -462,7 +485,8 @@ def fit_superquadrics(points, mask=None, *, outlier_ratio: float = 0.1, pose: st
     counts = msk.sum(1)
     if (counts < MIN_POINTS).any():
         i = int(np.argmax(counts < MIN_POINTS))
-        raise InputError(f"points: cloud {i} has {int(counts[i])} valid points, need >= {MIN_POINTS}")
+        raise InputError(f"points: cloud {i} has {int(counts[i])} valid points, "
+                         f"need >= {MIN_POINTS}")
     cap = capacity(pts.shape[1])
     pts = np.where(msk[..., None], pts, 0.0)
     pts = np.pad(pts, ((0, 0), (0, cap - pts.shape[1]), (0, 0)))

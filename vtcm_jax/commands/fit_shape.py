@@ -31,7 +31,8 @@ bad file is reported in its entry ("error") and on stderr, and the others are st
 
 def register(subparsers) -> None:
     p = subparsers.add_parser("fit-shape", help="fit a superquadric to a point cloud (m)",
-                              description=_HELP, formatter_class=argparse.RawDescriptionHelpFormatter)
+                              description=_HELP,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("file", nargs="?", help="point cloud file (m, world frame)")
     p.add_argument("--batch", metavar="DIR", help="fit every cloud file in DIR in one call")
     p.add_argument("--outlier-ratio", type=float, default=0.1, metavar="W",
