@@ -42,7 +42,11 @@ Effective pair frictions: MuJoCo mixes frictions with ``max`` unless the geoms' 
 differ, in which case the higher-priority geom's friction is used. Priorities: support spheres 2
 (friction = the object's table friction, default 0.3), table 1, pad 2 (``mu_r`` = 0.5), shape
 geom 0. Hence table-object = the object's ``friction`` and finger-object = ``mu_r``. Contacts
-use ``condim 3`` and the elliptic cone (isotropic Coulomb friction, as in the analytic model).
+use ``condim 3`` and the elliptic cone (isotropic Coulomb friction, as in the analytic model)
+with ``impratio = 10``: MuJoCo's soft friction lets a sticking contact creep under tangential
+load; at the default ``impratio = 1`` a push 14 deg off a face normal drifted 3-5.5 mm from the
+analytic prediction in 5 s, growing with the mass, and ``impratio = 10`` cut that to 0.4-1.3 mm
+(benchmarks/validate_push.py).
 """
 
 from __future__ import annotations
@@ -58,6 +62,7 @@ PUSHER_RADIUS = 0.005  # m
 PAD_MASS = 0.5  # kg; with KP: natural frequency 200 rad/s, stable at TIMESTEP (implicitfast)
 KP = 20000.0  # N/m, pusher position servo
 KV = 200.0  # N s/m, critical damping 2 sqrt(KP PAD_MASS)
+IMPRATIO = 10.0  # friction 10x stiffer than normal: less creep at the finger (see docstring)
 MU_R = 0.5
 GROUP_SHAPE, GROUP_TABLE, GROUP_PUSHER, GROUP_SUPPORT = 0, 1, 2, 3
 RAY_GROUPS = (1, 1, 1, 0, 0, 0)  # what the cameras see: shape, table, pusher (not the supports)
@@ -138,7 +143,8 @@ def scene_xml(spec: ObjectSpec, *, mu_r: float = MU_R, timestep: float = TIMESTE
     cams.append(_mj_camera("observation", camera.observation_camera()))
     return f"""<mujoco model="vtcm_push">
   <compiler angle="radian"/>
-  <option timestep="{timestep}" cone="elliptic" integrator="implicitfast" gravity="0 0 -9.81"/>
+  <option timestep="{timestep}" cone="elliptic" impratio="{IMPRATIO}" integrator="implicitfast"
+          gravity="0 0 -9.81"/>
   <asset>{asset}</asset>
   <worldbody>
     <geom name="table" type="plane" size="1 1 0.01" group="{GROUP_TABLE}" contype="1"
