@@ -74,13 +74,13 @@ def _write(path, arr):
 def test_bad_inputs_exit_2_with_one_line(case, tmp_path, capsys, clouds):
     d, _, _ = clouds
     rng = np.random.default_rng(0)
+    z50 = np.zeros(50)
     args = {
         "missing": lambda: [str(tmp_path / "nope.npy")],
         "empty": lambda: [_write(tmp_path / "e.xyz", "")],
         "few": lambda: [_write(tmp_path / "f.xyz", rng.normal(size=(5, 3)))],
         "nan": lambda: [_write(tmp_path / "n.xyz", np.full((20, 3), np.nan))],
-        "plane": lambda: [_write(tmp_path / "p.xyz", np.c_[rng.normal(size=(50, 2)), np.zeros(50)])
-                          ],
+        "plane": lambda: [_write(tmp_path / "p.xyz", np.c_[rng.normal(size=(50, 2)), z50])],
         "line": lambda: [_write(tmp_path / "l.xyz", np.linspace(0, 1, 50)[:, None] * [1, 2, 3])],
         "text": lambda: [_write(tmp_path / "t.ply", "hello")],
         "ratio": lambda: [str(d / "a.npy"), "--outlier-ratio", "1.2"],

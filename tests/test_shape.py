@@ -43,8 +43,9 @@ def test_accuracy_on_partial_views(dataset, batched):
     rel = np.asarray(rel)
     print(f"\nsurface distance / size over {N_SHAPES} shapes: median {100 * np.median(rel):.3f} %, "
           f"max {100 * rel.max():.3f} % (shape {int(rel.argmax())})")
-    assert np.median(rel) <= 0.002
-    assert rel.max() <= 0.05
+    summary = f"median {100 * np.median(rel):.3f} %, max {100 * rel.max():.3f} %"
+    assert np.median(rel) <= 0.002, summary
+    assert rel.max() <= 0.05, summary
     # the fit reports sensible diagnostics
     assert np.all(batched.scale[:, 0] >= batched.scale[:, 1])
     np.testing.assert_allclose(batched.rotation[:, 2], [[0, 0, 1]] * N_SHAPES, atol=1e-6)
