@@ -112,6 +112,39 @@ def main(argv=None):
     return 0
 
 
+_NOTES = """\
+## Where the two disagree, and why
+
+Scene choices that make MJX and the analytic model agree on the physics (vtcm_jax/sim/scene.py):
+uniform support pressure from 16 support spheres whose mean distance equals the footprint's
+uniform-pressure c (within 2 % of superquadric.friction_moment_ratio); no roll/pitch joints (the
+tipping couple of a push at the centre height would otherwise shift the pressure); a pad that
+spins freely about the horizontal axis across the push (a rigid pad let MuJoCo press the object
+down by vertical friction, +13 % sliding force); impratio 10 (less soft-friction creep).
+
+* Forces agree to well under 1 % on every push: with the support pressure uniform, the sliding
+  force is mu m g in both. The residual is the 16-point discretisation of the footprint and the
+  meshes' faceted footprints (the pillow's 24-gon section has c 1.9 % above the superquadric's).
+* Centre pushes translate straight in both (errors well under 1 mm, mostly the start-up: MuJoCo's
+  soft contacts need a fraction of a mm of penetration before the object moves).
+* Oblique pushes (14 deg off a face normal, finger sticking) are where the positions differ by
+  up to 1.7 mm and the yaw by up to 4 deg. A sticking push aimed at the COM is neutrally stable
+  in yaw: the analytic twist is a pure translation (omega = r x v / c^2 = 0), while in MuJoCo the
+  start-up transient, the 5 mm pad's contact point (offset r sin(14 deg) = 1.2 mm sideways from
+  the point pusher's) and the soft contacts leave a small yaw that then persists, and the
+  object's path follows its yaw. With impratio = 1 the finger also crept along the face under
+  the tangential load, by more for heavier objects (3-5.5 mm); impratio = 10 removed most of it.
+* The diamond's oblique push (5.0 mm, 9 deg) meets an edge 31 deg off its normal, outside the
+  finger's friction cone (atan 0.5 = 26.6 deg): the finger slides toward the vertex, where the
+  analytic superellipse (eps2 = 2) has a corner and the contact normal turns quickly, so small
+  differences in where the sliding finger is grow into yaw.
+* Prisms and meshes: the analytic model pushes the fitted superellipse (beta), MJX the true
+  polygon or mesh; the contact is projected radially onto the superellipse for the analytic
+  model ("contact_shift_mm" in the JSON: up to 1.6 mm for the hexagon, whose superellipse fit is
+  a circle between its apothem and circumradius). Through the centre this changes nothing.
+"""
+
+
 def _markdown(rows, summary, env):
     lines = [
         "# Analytic push model vs MuJoCo MJX (paper30)",
@@ -134,6 +167,7 @@ def _markdown(rows, summary, env):
             f"{r['travel_mm']:.1f} | {r['yaw_mjx_deg']:.1f} | {r['pos_err_mm']:.2f} | "
             f"{r['yaw_err_deg']:.2f} | {r['force_mjx']:.3f} | {r['force_analytic']:.3f} | "
             f"{100 * r['force_rel_err']:+.1f} |")
+    lines += ["", _NOTES]
     os.makedirs(RESULTS, exist_ok=True)
     path = os.path.join(RESULTS, "validate_push.md")
     with open(path, "w") as f:
