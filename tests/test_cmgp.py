@@ -1,0 +1,204 @@
+"""CM-GP against scikit-learn (float64, same hyper-parameters; fitted LML), masking, no-recompile,
+the flat prior of an empty dataset (A9) and boundary validation."""
+
+from __future__ import annotations
+
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from sklearn.exceptions import ConvergenceWarning
+from sklearn.gaussian_process import GaussianProcessRegressor
+from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
+
+from vtcm_jax import cmgp
+from vtcm_jax.errors import InputError
+
+B = cmgp.Bounds()
+
+
+def _data(n, seed=0):
+    """Shapes and masses 'density x superquadric volume + noise', as the lifelong loop makes."""
+    r = np.random.default_rng(seed)
+    X = np.column_stack([r.uniform(0.3, 1.5, n), r.uniform(0.3, 1.5, n),
+                         r.uniform(0.02, 0.08, (n, 3))])
+    vol = 8 * X[:, 2] * X[:, 3] * X[:, 4] * (0.5 + 0.3 / (X[:, 0] + X[:, 1]))
+    y = 400.0 * vol + r.normal(0.0, 0.03, n)
+    return X, np.clip(y, 0.05, None)
+
+
+def _sk_kernel(additive):
+    c = ConstantKernel(1.0, B.amp)
+    rbf = RBF(np.ones(5), B.length)
+    return (c + rbf if additive else c * rbf) + WhiteKernel(0.1, B.noise)
+
+
+def _standardise(X):
+    return (X - X.mean(0)) / X.std(0)
+
+
+def _sk(X, y, additive=False, restarts=0):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        return GaussianProcessRegressor(_sk_kernel(additive), normalize_y=True,
+                                        n_restarts_optimizer=restarts,
+                                        random_state=0).fit(_standardise(X), y)
+
+
+def _sk_params(g):
+    """(c, l [5], noise) of scikit-learn's fitted kernel ((C * RBF or C + RBF) + White)."""
+    k = g.kernel_
+    return k.k1.k1.constant_value, k.k1.k2.length_scale, k.k2.noise_level
+
+
+def _model64(X, y, capacity, additive):
+    """A float64 model holding (X, y) with NumPy standardisation (no JAX fit involved)."""
+    m = cmgp.empty(capacity, additive=additive)
+    n = X.shape[0]
+    Xp = np.zeros((capacity, 5)); Xp[:n] = X  # noqa: E702
+    yp = np.zeros(capacity); yp[:n] = y  # noqa: E702
+    return m._replace(X=jnp.asarray(Xp), y=jnp.asarray(yp), mask=jnp.arange(capacity) < n,
+                      x_mean=jnp.asarray(X.mean(0)), x_std=jnp.asarray(X.std(0)),
+                      y_mean=jnp.asarray(y.mean()), y_std=jnp.asarray(y.std()))
+
+
+@pytest.mark.parametrize("additive", [False, True])
+def test_predict_and_lml_match_sklearn_float64(additive):
+    X, y = _data(25)
+    Xq, _ = _data(7, seed=1)
+    g = _sk(X, y, additive)
+    amp, length, noise = _sk_params(g)
+    mu_sk, sd_sk = g.predict((Xq - X.mean(0)) / X.std(0), return_std=True)
+    with jax.enable_x64(True):
+        m = cmgp.with_params(_model64(X, y, 32, additive), amp=amp, length=length, noise=noise)
+        assert m.X.dtype == jnp.float64
+        mu, var = cmgp.predict(m, Xq, sigma_min=0.0, m_min=0.0)
+        lml = float(cmgp.log_marginal_likelihood(m))
+    np.testing.assert_allclose(mu, mu_sk, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(var, sd_sk**2, rtol=1e-5, atol=1e-8)
+    np.testing.assert_allclose(lml, g.log_marginal_likelihood_value_, rtol=1e-8)
+
+
+def test_fitted_lml_within_one_percent_of_sklearn_optimum():
+    X, y = _data(30)
+    g = _sk(X, y, restarts=5)
+    m = cmgp.fit(X, y)  # float32, library default
+    theta = np.concatenate([[m.log_amp], m.log_length, [m.log_noise]]).astype(np.float64)
+    ours_exact = g.log_marginal_likelihood(theta)  # our optimum, scored by sklearn in float64
+    best = g.log_marginal_likelihood_value_
+    assert abs(ours_exact - best) <= 0.01 * abs(best), (ours_exact, best)
+    assert abs(float(cmgp.log_marginal_likelihood(m)) - ours_exact) <= 1e-3 * abs(best)
+    # same standardisation as the reference
+    np.testing.assert_allclose(m.x_mean, X.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(m.x_std, X.std(0), rtol=1e-4)
+    np.testing.assert_allclose(m.y_mean, y.mean(), rtol=1e-5)
+    # the natural-scale LML is the density of y in kg (change of variables)
+    nat = float(cmgp.log_marginal_likelihood(m, natural=True))
+    np.testing.assert_allclose(nat, float(cmgp.log_marginal_likelihood(m)) - 30 * np.log(y.std()),
+                               rtol=1e-5)
+
+
+def test_masked_padding_is_exact(rng):
+    X, y = _data(12)
+    Xq, _ = _data(5, seed=2)
+    with jax.enable_x64(True):
+        small = cmgp.with_params(_model64(X, y, 12, False), amp=2.0, length=[1, 2, 0.5, 1, 3],
+                                 noise=0.01)
+        big = cmgp.with_params(_model64(X, y, 40, False), amp=2.0, length=[1, 2, 0.5, 1, 3],
+                               noise=0.01)
+        # garbage in the padding must not matter
+        big = big._replace(X=big.X.at[12:].set(rng.normal(size=(28, 5))),
+                           y=big.y.at[12:].set(rng.uniform(1, 9, 28)))
+        for a, b in zip(cmgp.predict(small, Xq), cmgp.predict(big, Xq), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(cmgp.log_marginal_likelihood(small),
+                                   cmgp.log_marginal_likelihood(big), rtol=1e-12)
+
+
+def test_add_refit_grows_without_recompiling():
+    X, y = _data(6)
+    m = cmgp.refit(cmgp.add(cmgp.fit(X[:2], y[:2]), X[2], y[2]))  # compiles each piece once
+    cmgp.predict(m, X[:2])
+    sizes = (cmgp._refit._cache_size(), cmgp._add._cache_size(), cmgp._predict._cache_size())
+    for i in range(3, 6):
+        m = cmgp.refit(cmgp.add(m, X[i], y[i]))
+        cmgp.predict(m, X[:2])
+    assert (cmgp._refit._cache_size(), cmgp._add._cache_size(),
+            cmgp._predict._cache_size()) == sizes
+    assert int(m.n) == 6
+    np.testing.assert_array_equal(np.asarray(m.X[:6], np.float32), X.astype(np.float32))
+    # growing by add + refit lands on the same optimum as one fit of the whole set
+    full = cmgp.fit(X, y)
+    np.testing.assert_allclose(cmgp.log_marginal_likelihood(m),
+                               cmgp.log_marginal_likelihood(full), rtol=1e-3, atol=1e-3)
+    full_cap = cmgp.empty(3)
+    full_cap = cmgp.add(cmgp.add(cmgp.add(full_cap, X[0], y[0]), X[1], y[1]), X[2], y[2])
+    with pytest.raises(InputError, match="full"):
+        cmgp.add(full_cap, X[3], y[3])
+
+
+def test_empty_dataset_gives_flat_prior():
+    Xq, _ = _data(4)
+    for m in (cmgp.empty(16), cmgp.fit(np.zeros((0, 5)), np.zeros(0))):
+        mu, var = cmgp.predict(m, Xq)
+        np.testing.assert_allclose(mu, 0.5)
+        np.testing.assert_allclose(var, 0.25**2)
+        assert float(cmgp.log_marginal_likelihood(m)) == 0.0
+    mu, var = cmgp.predict(cmgp.empty(16), Xq[0])
+    assert mu.shape == () and float(mu) == 0.5
+
+
+def test_variance_floor_and_log_mass_option():
+    X, y = _data(10)
+    m = cmgp.with_params(cmgp.fit(X, y), amp=1.0, length=1.0, noise=1e-4)
+    _, var = cmgp.predict(m, X[:3], sigma_min=0.05)
+    assert np.all(np.asarray(var) >= 0.05**2 * (1 - 1e-6))
+    # log-mass: log-normal moments of the GP fitted on log y (closed form)
+    lm = m._replace(log_mass=jnp.asarray(True))
+    lm = lm._replace(y_mean=jnp.mean(jnp.log(lm.y[:10])), y_std=jnp.std(jnp.log(lm.y[:10])))
+    plain = m._replace(y=m.y.at[:10].set(jnp.log(m.y[:10])), y_mean=lm.y_mean, y_std=lm.y_std)
+    Xq, _ = _data(4, seed=3)
+    mu_l, var_l = cmgp.predict(plain, Xq, sigma_min=0.0, m_min=-1e9)
+    mu, var = cmgp.predict(lm, Xq, sigma_min=0.0)
+    np.testing.assert_allclose(mu, np.exp(mu_l + var_l / 2), rtol=1e-5)
+    np.testing.assert_allclose(var, np.expm1(var_l) * np.exp(2 * mu_l + var_l), rtol=1e-4)
+    assert np.all(np.asarray(mu) > 0)
+
+
+def test_shared_length_option_ties_scales():
+    X, y = _data(15)
+    m = cmgp.fit(X, y, shared_length=True)
+    assert np.ptp(np.asarray(m.log_length)) == 0.0
+    assert np.isfinite(float(cmgp.log_marginal_likelihood(m)))
+
+
+@pytest.mark.parametrize("X,y,msg", [
+    (np.zeros((3, 4)), np.ones(3), "X: expected shape"),
+    (np.zeros((3, 5)), np.ones(2), "y: expected shape"),
+    (np.full((2, 5), np.nan), np.ones(2), "X: contains NaN"),
+    (np.zeros((2, 5)), np.array([0.3, -0.1]), "y: masses must be > 0"),
+    (np.zeros((70, 5)), np.ones(70), "capacity"),
+])
+def test_fit_rejects_bad_input(X, y, msg):
+    with pytest.raises(InputError, match=msg):
+        cmgp.fit(X, y)
+
+
+def test_predict_rejects_bad_input():
+    m = cmgp.empty(8)
+    with pytest.raises(InputError, match="Xq"):
+        cmgp.predict(m, np.zeros((3, 4)))
+    with pytest.raises(InputError, match="NaN"):
+        cmgp.predict(m, np.full((1, 5), np.nan))
+
+
+def test_one_object_keeps_default_hyperparameters_closed_form():
+    """n = 1: targets scaled by the flat prior's 0.25 kg, c = 1, l = 1, sigma_n^2 = 0.1 kept."""
+    x = np.array([1.0, 1.0, 0.05, 0.04, 0.03])
+    m = cmgp.fit(x[None], np.array([0.7]))
+    mu, var = cmgp.predict(m, np.stack([x, x + np.array([0.0, 0.0, 10.0, 0.0, 0.0])]))
+    np.testing.assert_allclose(mu, [0.7, 0.7], rtol=1e-6)
+    near = 0.0625 * (1.0 - 1.0 / 1.1 + 0.1)  # s_y^2 (c - c^2 / (c + sigma_n^2) + sigma_n^2)
+    np.testing.assert_allclose(var, [near, 0.0625 * 1.1], rtol=1e-5)

@@ -1,0 +1,54 @@
+"""Surprise rule (A20 forms, threshold, first object always added) against closed forms."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.stats import norm
+
+from vtcm_jax import cmgp, surprise
+from vtcm_jax.errors import InputError
+
+
+def test_mahalanobis_closed_form_and_nll_identity():
+    mu_h = np.array([0.5, 0.8, 0.2, 0.45])
+    mu_0, var_0 = np.array([0.5, 0.5, 0.4, 0.5]), np.array([0.0625, 0.09, 0.01, 0.0025])
+    s = np.asarray(surprise.surprise(mu_h, mu_0, var_0))
+    np.testing.assert_allclose(s, [0.0, 1.0, 4.0, 1.0], rtol=1e-6, atol=1e-7)
+    # equals 2 (NLL - 1/2 log 2 pi sigma0^2) with the NLL from SciPy
+    nll = -norm.logpdf(mu_h, mu_0, np.sqrt(var_0))
+    np.testing.assert_allclose(s, 2 * (nll - 0.5 * np.log(2 * np.pi * var_0)), rtol=1e-5,
+                               atol=1e-6)
+    np.testing.assert_allclose(surprise.surprise(mu_h, mu_0, var_0, form="nll"), nll, rtol=1e-5)
+
+
+def test_literal_form_cannot_reach_threshold_for_plausible_masses():
+    # A20: (0.07..1 kg differences)^2 * variances < 1 kg^2 stays below alpha = 1
+    mu_h, mu_0 = np.linspace(0.07, 1.0, 5), np.full(5, 0.5)
+    lit = np.asarray(surprise.surprise(mu_h, mu_0, 0.5, form="literal"))
+    np.testing.assert_allclose(lit, (mu_h - 0.5) ** 2 * 0.5, rtol=1e-5)
+    assert np.all(lit < surprise.ALPHA)
+
+
+def test_threshold_and_first_object():
+    add = np.asarray(surprise.should_add(np.array([0.99, 1.0, 3.0, 0.0]), np.array([5, 5, 5, 0])))
+    assert add.tolist() == [False, True, True, True]
+    assert float(surprise.data_fraction(add)) == 0.75
+    assert float(surprise.data_fraction(np.zeros(0, bool))) == 0.0
+    with pytest.raises(InputError, match="form"):
+        surprise.surprise(0.1, 0.2, 0.3, form="kl")
+
+
+def test_update_adds_first_then_only_surprising_objects():
+    beta = np.array([1.0, 1.0, 0.05, 0.04, 0.03])
+    m = cmgp.empty(8)
+    m, s0, a0 = surprise.update(m, beta, 0.5)  # prior mean: zero surprise, added anyway (A9)
+    assert a0 and float(s0) == 0.0 and int(m.n) == 1
+    mu, var = cmgp.predict(m, beta)
+    # the same shape and mass again is unsurprising and leaves the dataset alone
+    m2, s1, a1 = surprise.update(m, beta, float(mu))
+    assert not a1 and int(m2.n) == 1
+    # a mass 3 sigma away is surprising
+    m3, s2, a2 = surprise.update(m, beta, float(mu) + 3 * float(np.sqrt(var)))
+    assert a2 and int(m3.n) == 2
+    np.testing.assert_allclose(s2, 9.0, rtol=1e-4)

@@ -1,0 +1,363 @@
+"""Cross-modal GP (CM-GP): a Gaussian prior on mass from superquadric shape (METHOD.md Sec. 3).
+
+Inputs are shape vectors ``beta = (eps1, eps2, ax, ay, az)`` (exponents, semi-axes in m), targets
+are masses in kg (the dual filter's final mass means). The model follows Rasmussen & Williams
+(2006), eqs. 2.25-2.26 and 2.30, with tinygp doing the kernel algebra and Cholesky solves.
+
+Choices (METHOD.md **A8**, default): kernel ``Constant x RBF`` with ARD length scales (option: one
+shared scale) plus learned white noise; option ``Constant + RBF`` (``additive=True``, then
+``k = c + exp(-r^2/2)`` as scikit-learn's ``ConstantKernel() + RBF()``). Inputs are standardised
+with the dataset's (masked) mean and std, targets normalised as scikit-learn's ``normalize_y``:
+``t = (y - m0) / s_y`` with ``m0`` the masked mean and ``s_y`` the masked std (ddof 0). A zero
+``s_y`` (one object, or equal masses) becomes the flat prior's 0.25 kg (A9), and with fewer than
+two objects the hyper-parameters are not fitted but kept (defaults ``c = 1, l = 1,
+sigma_n^2 = 0.1``), so one object gives ``N(y_1, ~0.11^2)`` near its shape and about the flat
+prior's variance far from it.
+Hyper-parameters ``(log c, log l_1..5, log sigma_n^2)`` maximise the log marginal likelihood with
+optax L-BFGS (fixed iteration budget, ``lax.scan``), vmapped over a deterministic grid of
+restarts plus the current parameters (warm start) and, if ``key`` is given, random restarts; the
+best finite optimum wins. Parameters are clipped to box bounds inside the objective.
+
+Prediction returns the *noisy-target* variance ``s_y^2 (c - k*^T K_y^-1 k* + sigma_n^2)``,
+floored at ``sigma_min^2`` (A8), as scikit-learn's ``predict(return_std=True)`` with a
+``WhiteKernel`` does. Positivity of mass: by default the GP models plain mass and the mean is
+clipped at ``m_min`` (the GP mean reverts to ``m0 > 0`` away from data, so this only guards
+wild interpolation); option ``log_mass=True`` models ``log y`` and returns the log-normal mean and
+variance, positive by construction.
+
+Fixed capacity: the dataset lives in ``[capacity]`` buffers with a boolean mask. Masked rows get
+zero kernel rows/columns, unit diagonal and zero target, so ``K_y`` is block-diagonal with an
+identity block: they drop out of every solve and determinant exactly, and the ``log 2 pi`` term
+is counted for the valid rows only. A growing dataset therefore never recompiles.
+
+Empty dataset (**A9**): the paper's flat prior ``N(0.5, 0.25^2)`` kg (variance 0.0625 kg^2).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from tinygp import GaussianProcess, kernels, transforms
+
+from vtcm_jax.errors import InputError, as_finite_array
+
+D = 5  # beta = (eps1, eps2, ax, ay, az)
+CAPACITY = 64
+PRIOR_MEAN = 0.5  # kg, A9
+PRIOR_VAR = 0.25**2  # kg^2, A9 ("sigma = 0.25^2" read as a variance)
+PRIOR_STD = 0.25  # kg: target scale while it cannot be estimated (one object, equal masses)
+SIGMA_MIN = 0.01  # kg: floor of the predictive std (A8)
+M_MIN = 1e-3  # kg: floor of the predictive mean (plain-mass mode)
+LS_STEPS = 8  # zoom line-search budget per L-BFGS iteration (vmapped: the slowest start sets it)
+_LOG_2PI = float(np.log(2.0 * np.pi))
+
+
+class Bounds(NamedTuple):
+    """Box bounds (natural scale, on standardised X / normalised y) of the hyper-parameters."""
+
+    amp: tuple[float, float] = (1e-2, 1e2)
+    length: tuple[float, float] = (1e-2, 1e2)
+    noise: tuple[float, float] = (1e-4, 1e1)  # 1e-4: float32 Cholesky of 64 points stays sound
+
+
+DEFAULT_BOUNDS = Bounds()
+
+
+class Model(NamedTuple):
+    """A CM-GP: data buffers, standardisation and hyper-parameters (a pytree of arrays)."""
+
+    X: jax.Array  # [cap, 5] raw beta rows
+    y: jax.Array  # [cap] masses, kg (0 in masked rows)
+    mask: jax.Array  # [cap] bool, True for valid rows
+    x_mean: jax.Array  # [5] standardisation of X (masked mean)
+    x_std: jax.Array  # [5] (masked std, 1 where 0)
+    y_mean: jax.Array  # [] m0 of the modelled target (mass, or log-mass), its mean
+    y_std: jax.Array  # [] its std (1 where 0)
+    log_amp: jax.Array  # [] log c (Constant kernel)
+    log_length: jax.Array  # [5] log RBF length scales, standardised units
+    log_noise: jax.Array  # [] log sigma_n^2 (WhiteKernel noise level)
+    additive: jax.Array  # [] bool: Constant + RBF instead of Constant x RBF (A8 option)
+    log_mass: jax.Array  # [] bool: GP on log(mass) (positivity option)
+
+    @property
+    def n(self) -> jax.Array:
+        return jnp.sum(self.mask)
+
+
+# ----------------------------------------------------------------------------- construction
+def _float():
+    return jax.dtypes.canonicalize_dtype(jnp.float64)  # float32 unless x64 is enabled
+
+
+def empty(capacity: int = CAPACITY, *, additive: bool = False, log_mass: bool = False) -> Model:
+    """An empty model of fixed ``capacity``; predicts the flat prior N(0.5, 0.25^2) (A9)."""
+    f = _float()
+    return Model(
+        X=jnp.zeros((capacity, D), f), y=jnp.zeros((capacity,), f),
+        mask=jnp.zeros((capacity,), bool),
+        x_mean=jnp.zeros((D,), f), x_std=jnp.ones((D,), f),
+        y_mean=jnp.zeros((), f), y_std=jnp.ones((), f),
+        log_amp=jnp.zeros((), f), log_length=jnp.zeros((D,), f),
+        log_noise=jnp.asarray(np.log(0.1), f),
+        additive=jnp.asarray(additive), log_mass=jnp.asarray(log_mass))
+
+
+def add(model: Model, x, y) -> Model:
+    """Insert ``(x [5], y [] kg)`` into the first free slot (jit-friendly; no refit).
+
+    A full buffer is left unchanged (inside jit nothing can raise); outside jit this raises
+    :class:`InputError` instead. Call :func:`refit` afterwards to update the hyper-parameters.
+    """
+    if not isinstance(x, jax.core.Tracer) and not isinstance(y, jax.core.Tracer):
+        as_finite_array(x, "x", shape=(D,))
+        _check_mass(as_finite_array(y, "y", shape=()), "y")
+        if not isinstance(model.mask, jax.core.Tracer) and bool(np.all(model.mask)):
+            raise InputError(f"cmgp.add: dataset full (capacity {model.mask.shape[0]})")
+    return _add(model, jnp.asarray(x, model.X.dtype), jnp.asarray(y, model.y.dtype))
+
+
+@jax.jit
+def _add(model: Model, x, y) -> Model:
+    idx = jnp.argmin(model.mask)  # first False
+    free = ~model.mask[idx]
+    return model._replace(
+        X=model.X.at[idx].set(jnp.where(free, x, model.X[idx])),
+        y=model.y.at[idx].set(jnp.where(free, y, model.y[idx])),
+        mask=model.mask.at[idx].set(True))
+
+
+# ----------------------------------------------------------------------------- kernel and LML
+class _Masked(kernels.Kernel):
+    """Zero covariance for masked inputs: ``k((x, m), (x', m')) = m m' k(x, x')``."""
+
+    base: kernels.Kernel
+
+    def evaluate(self, X1, X2):
+        (x1, m1), (x2, m2) = X1, X2
+        return m1 * m2 * self.base.evaluate(x1, x2)
+
+
+def _kernel(log_amp, log_length, additive):
+    rbf = transforms.Linear(jnp.exp(-log_length), kernels.ExpSquared())
+    amp = jnp.exp(log_amp)
+    # both forms are cheap; select without a Python branch so `additive` can be a traced leaf
+    return _Masked(_Select(amp * rbf, kernels.Constant(amp) + rbf, additive))
+
+
+class _Select(kernels.Kernel):
+    a: kernels.Kernel
+    b: kernels.Kernel
+    use_b: jax.Array
+
+    def evaluate(self, X1, X2):
+        return jnp.where(self.use_b, self.b.evaluate(X1, X2), self.a.evaluate(X1, X2))
+
+
+def _standardised(model: Model):
+    """(Xs [cap, 5], maskf [cap], t [cap]) with masked rows zeroed."""
+    maskf = model.mask.astype(model.X.dtype)
+    Xs = (model.X - model.x_mean) / model.x_std * maskf[:, None]
+    raw = jnp.where(model.log_mass, jnp.log(jnp.where(model.mask, model.y, 1.0)), model.y)
+    t = jnp.where(model.mask, (raw - model.y_mean) / model.y_std, 0.0)
+    return Xs, maskf, t
+
+
+def _gp(model: Model, log_amp, log_length, log_noise, Xs, maskf) -> GaussianProcess:
+    diag = jnp.where(maskf > 0, jnp.exp(log_noise), 1.0)
+    return GaussianProcess(_kernel(log_amp, log_length, model.additive), (Xs, maskf), diag=diag)
+
+
+def _lml(model: Model, log_amp, log_length, log_noise, Xs, maskf, t):
+    """LML of the normalised targets of the valid rows (masked rows contribute exactly 0)."""
+    lp = _gp(model, log_amp, log_length, log_noise, Xs, maskf).log_probability(t)
+    n_pad = maskf.shape[0] - jnp.sum(maskf)
+    return lp + 0.5 * n_pad * _LOG_2PI  # tinygp counts -1/2 log 2 pi for every row
+
+
+def log_marginal_likelihood(model: Model, *, natural: bool = False):
+    """Log marginal likelihood of the fitted hyper-parameters (float).
+
+    Default (``natural=False``): of the normalised targets ``(y - m0)/s_y`` given standardised
+    inputs, which is exactly scikit-learn's ``log_marginal_likelihood_value_`` for
+    ``GaussianProcessRegressor(normalize_y=True)`` fitted on the same standardised inputs.
+    ``natural=True``: the density of the raw targets (kg, or log kg with ``log_mass``), i.e. the
+    normalised value minus ``n log s_y`` (change of variables). 0 for an empty dataset.
+    """
+    v = _lml_jit(model)
+    if natural:
+        v = v - model.n * jnp.log(model.y_std)
+    return v
+
+
+@jax.jit
+def _lml_jit(model: Model):
+    Xs, maskf, t = _standardised(model)
+    v = _lml(model, model.log_amp, model.log_length, model.log_noise, Xs, maskf, t)
+    return jnp.where(model.n > 0, v, 0.0)
+
+
+# ----------------------------------------------------------------------------- fitting
+def _restart_grid(dtype):
+    """Deterministic restarts (c, l, sigma_n^2): short to long length scales at two noise levels,
+    plus two near-linear starts (large c and l, little noise), where small smooth datasets such
+    as "mass ~ density x volume" often have their optimum."""
+    rows = [(1.0, 0.3, 1e-2), (1.0, 1.0, 1e-2), (1.0, 3.0, 1e-2), (1.0, 1.0, 0.3),
+            (1.0, 3.0, 0.3), (1.0, 10.0, 0.3), (10.0, 10.0, 1e-3), (30.0, 30.0, 1e-4)]
+    return jnp.log(jnp.asarray(rows, dtype))  # [8, 3]
+
+
+@functools.partial(jax.jit, static_argnames=("n_steps", "shared_length"))
+def _refit(model: Model, key, bounds: Bounds, n_steps: int = 30,
+           shared_length: bool = False) -> Model:
+    f = model.X.dtype
+    maskf = model.mask.astype(f)
+    n = jnp.sum(maskf)
+    nz = jnp.maximum(n, 1.0)
+    # standardisation (masked, ddof 0; a zero std becomes 1 as in scikit-learn)
+    x_mean = jnp.sum(model.X * maskf[:, None], 0) / nz
+    x_std = jnp.sqrt(jnp.sum(((model.X - x_mean) ** 2) * maskf[:, None], 0) / nz)
+    x_std = jnp.where(x_std > 1e-12, x_std, 1.0)
+    raw = jnp.where(model.log_mass, jnp.log(jnp.where(model.mask, model.y, 1.0)), model.y)
+    y_mean = jnp.sum(raw * maskf) / nz
+    y_std = jnp.sqrt(jnp.sum((raw - y_mean) ** 2 * maskf) / nz)
+    y_std = jnp.where(y_std > 1e-12, y_std, jnp.where(model.log_mass, 0.5, PRIOR_STD))
+    model = model._replace(x_mean=x_mean, x_std=x_std, y_mean=y_mean, y_std=y_std)
+    Xs, maskf, t = _standardised(model)
+
+    lo = jnp.log(jnp.asarray([bounds.amp[0]] + [bounds.length[0]] * D + [bounds.noise[0]], f))
+    hi = jnp.log(jnp.asarray([bounds.amp[1]] + [bounds.length[1]] * D + [bounds.noise[1]], f))
+
+    def unpack(theta):
+        theta = jnp.clip(theta, lo, hi)
+        ll = jnp.where(shared_length, jnp.broadcast_to(theta[1], (D,)), theta[1:1 + D])
+        return theta[0], ll, theta[1 + D]
+
+    def loss(theta):
+        return -_lml(model, *unpack(theta), Xs, maskf, t)
+
+    opt = optax.lbfgs(linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=LS_STEPS))
+    vg = optax.value_and_grad_from_state(loss)
+
+    def solve(theta0):
+        def step(carry, _):
+            theta, state = carry
+            value, grad = vg(theta, state=state)
+            grad = jnp.where(jnp.isfinite(grad), grad, 0.0)
+            upd, state = opt.update(grad, state, theta, value=value, grad=grad, value_fn=loss)
+            return (optax.apply_updates(theta, upd), state), None
+
+        (theta, _), _ = jax.lax.scan(step, (theta0, opt.init(theta0)), None, length=n_steps)
+        theta = jnp.clip(theta, lo, hi)
+        v = loss(theta)
+        return theta, jnp.where(jnp.isfinite(v), v, jnp.inf)
+
+    grid = _restart_grid(f)
+    inits = jnp.concatenate([grid[:, :1], jnp.repeat(grid[:, 1:2], D, 1), grid[:, 2:]], 1)
+    warm = jnp.concatenate([model.log_amp[None], model.log_length, model.log_noise[None]])
+    inits = jnp.concatenate([warm[None], inits], 0)
+    if key is not None:  # extra random restarts, uniform in the log box
+        u = jax.random.uniform(key, (4, 2 + D), f)
+        inits = jnp.concatenate([inits, lo + u * (hi - lo)], 0)
+    thetas, losses = jax.vmap(solve)(jnp.clip(inits, lo, hi))
+    best = unpack(thetas[jnp.argmin(losses)])
+    fitted = model._replace(log_amp=best[0], log_length=best[1], log_noise=best[2])
+    # fewer than 2 objects: the hyper-parameters are not identifiable (one zero target drives c
+    # and sigma_n^2 to their lower bounds), so keep the current ones (defaults c = 1, l = 1,
+    # sigma_n^2 = 0.1): the prior is then the flat prior's scale around the one mass (A9)
+    return jax.tree.map(lambda a, b: jnp.where(n >= 2, a, b), fitted, model)
+
+
+def refit(model: Model, *, key=None, bounds: Bounds = DEFAULT_BOUNDS, n_steps: int = 30,
+          shared_length: bool = False) -> Model:
+    """Re-standardise and refit the hyper-parameters on the model's valid rows (jit-friendly).
+
+    Maximises the LML with L-BFGS (``n_steps`` iterations) from 9 deterministic starts (the
+    current parameters and an 8-point grid) plus 4 random ones when ``key`` is given; keeps the
+    best.
+    ``shared_length=True`` ties the five length scales (A8 option).
+    """
+    bounds = Bounds(*(tuple(float(v) for v in b) for b in bounds))
+    return _refit(model, key, bounds, n_steps=n_steps, shared_length=shared_length)
+
+
+def fit(X, y, *, key=None, capacity: int = CAPACITY, additive: bool = False,
+        log_mass: bool = False, shared_length: bool = False, bounds: Bounds = DEFAULT_BOUNDS,
+        n_steps: int = 30) -> Model:
+    """Fit a CM-GP to shapes ``X [n, 5]`` and masses ``y [n]`` (kg); ``n <= capacity``.
+
+    Deterministic without ``key`` (restart grid); ``key`` adds random restarts. See module
+    docstring for the model (A8, A9). Raises :class:`InputError` on bad input.
+    """
+    X = as_finite_array(X, "X", shape=(None, D))
+    y = _check_mass(as_finite_array(y, "y", shape=(X.shape[0],)), "y")
+    if X.shape[0] > capacity:
+        raise InputError(f"X: {X.shape[0]} rows exceed the capacity {capacity}")
+    m = empty(capacity, additive=additive, log_mass=log_mass)
+    n = X.shape[0]
+    Xp = np.zeros((capacity, D)); Xp[:n] = X  # noqa: E702
+    yp = np.zeros((capacity,)); yp[:n] = y  # noqa: E702
+    m = m._replace(X=jnp.asarray(Xp, m.X.dtype), y=jnp.asarray(yp, m.y.dtype),
+                   mask=jnp.asarray(np.arange(capacity) < n))
+    return refit(m, key=key, bounds=bounds, n_steps=n_steps, shared_length=shared_length)
+
+
+def with_params(model: Model, *, amp, length, noise) -> Model:
+    """The model with given natural-scale hyper-parameters (c, l [5] or [], sigma_n^2)."""
+    f = model.X.dtype
+    return model._replace(
+        log_amp=jnp.log(jnp.asarray(amp, f)),
+        log_length=jnp.log(jnp.broadcast_to(jnp.asarray(length, f), (D,))),
+        log_noise=jnp.log(jnp.asarray(noise, f)))
+
+
+# ----------------------------------------------------------------------------- prediction
+def predict(model: Model, Xq, *, include_noise: bool = True, sigma_min: float = SIGMA_MIN,
+            m_min: float = M_MIN):
+    """Predictive mass ``(mean [m], variance [m])`` in kg and kg^2 at shapes ``Xq [m, 5]``.
+
+    ``Xq [5]`` gives scalars. The variance includes the white noise unless ``include_noise`` is
+    False and is floored at ``sigma_min^2``; an empty dataset gives N(0.5, 0.0625) (A9).
+    """
+    if not isinstance(Xq, jax.core.Tracer):
+        Xq = as_finite_array(Xq, "Xq")
+        if Xq.ndim not in (1, 2) or Xq.shape[-1] != D:
+            raise InputError(f"Xq: expected shape mx5 or 5, got {Xq.shape}")
+    Xq = jnp.asarray(Xq, model.X.dtype)
+    single = Xq.ndim == 1
+    mu, var = _predict(model, jnp.atleast_2d(Xq), include_noise, sigma_min, m_min)
+    return (mu[0], var[0]) if single else (mu, var)
+
+
+@functools.partial(jax.jit, static_argnames=("include_noise",))
+def _predict(model: Model, Xq, include_noise, sigma_min, m_min):
+    Xs, maskf, t = _standardised(model)
+    gp = _gp(model, model.log_amp, model.log_length, model.log_noise, Xs, maskf)
+    Xqs = (Xq - model.x_mean) / model.x_std
+    # explicit zero test diagonal: tinygp's default adds sqrt(machine eps) (3e-4 in float32)
+    cond = gp.condition(t, (Xqs, jnp.ones(Xq.shape[0], Xq.dtype)), diag=0.0).gp
+    mu_n, var_n = cond.loc, cond.variance
+    if include_noise:
+        var_n = var_n + jnp.exp(model.log_noise)
+    var_n = jnp.maximum(var_n, 0.0)
+    mu = model.y_mean + model.y_std * mu_n
+    var = model.y_std**2 * var_n
+    # log-mass option: log-normal moments of exp(GP)
+    mu_ln = jnp.exp(mu + 0.5 * var)
+    var_ln = jnp.expm1(var) * jnp.exp(2.0 * mu + var)
+    mu = jnp.where(model.log_mass, mu_ln, jnp.maximum(mu, m_min))
+    var = jnp.where(model.log_mass, var_ln, var)
+    var = jnp.maximum(var, sigma_min**2)
+    have = model.n > 0
+    return jnp.where(have, mu, PRIOR_MEAN), jnp.where(have, var, PRIOR_VAR)
+
+
+def _check_mass(y, name):
+    if np.any(y <= 0):
+        bad = y.ravel()[np.argmax(y.ravel() <= 0)]
+        raise InputError(f"{name}: masses must be > 0 kg, got {bad!r}")
+    return y

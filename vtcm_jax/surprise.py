@@ -1,0 +1,65 @@
+"""Surprise rule: decide whether an explored object enters the CM-GP's dataset (METHOD.md Sec. 7).
+
+With the GP prior ``N(mu_0, sigma_0^2)`` on the object's mass and the filter's final mean ``mu_H``:
+
+* ``"mahalanobis"`` (default, **A20**): ``(mu_H - mu_0)^2 / sigma_0^2``, which equals
+  ``2 (NLL - 1/2 log(2 pi sigma_0^2))`` with ``NLL = -log N(mu_H; mu_0, sigma_0^2)``;
+* ``"literal"``: the paper's printed form ``(mu_H - mu_0)^2 sigma_0^2`` (units kg^4);
+* ``"nll"``: the full Gaussian NLL ``1/2 (mahalanobis + log(2 pi sigma_0^2))`` (favours vague
+  priors).
+
+The object is added when ``surprise >= alpha`` (default 1) or when the dataset is empty (A9:
+the first object is always added). All functions are jnp code that broadcasts over objects.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vtcm_jax import cmgp
+from vtcm_jax.errors import InputError
+
+FORMS = ("mahalanobis", "literal", "nll")
+ALPHA = 1.0
+
+
+def surprise(mu_h, mu_0, var_0, *, form: str = "mahalanobis"):
+    """Surprise of the filter mean ``mu_h`` (kg) under the prior ``N(mu_0, var_0)`` (kg, kg^2)."""
+    if form not in FORMS:
+        raise InputError(f"surprise form: expected one of {', '.join(FORMS)}, got {form!r}")
+    d2 = jnp.square(jnp.asarray(mu_h) - mu_0)
+    if form == "literal":
+        return d2 * var_0
+    maha = d2 / var_0
+    if form == "nll":
+        return 0.5 * (maha + jnp.log(2.0 * np.pi * var_0))
+    return maha
+
+
+def should_add(score, n_data, *, alpha: float = ALPHA):
+    """Add the object if ``score >= alpha`` or the dataset holds ``n_data == 0`` objects (A9)."""
+    return (score >= alpha) | (jnp.asarray(n_data) == 0)
+
+
+def data_fraction(added) -> jax.Array:
+    """Fraction of explored objects kept in the dataset, from the boolean decisions ``added``."""
+    added = jnp.asarray(added)
+    return jnp.mean(added.astype(jnp.float32)) if added.size else jnp.asarray(0.0)
+
+
+def update(model: cmgp.Model, beta, mu_h, *, alpha: float = ALPHA, form: str = "mahalanobis",
+           **refit_kwargs):
+    """One step of the lifelong loop after exploring shape ``beta [5]`` with filter mean ``mu_h``.
+
+    Scores ``mu_h`` against the model's prior at ``beta``; if it is surprising (or the dataset is
+    empty) inserts ``(beta, mu_h)`` and refits. Returns ``(model, score, added)``. Host-level: the
+    refit runs only when the point is added.
+    """
+    mu_0, var_0 = cmgp.predict(model, beta)
+    score = surprise(mu_h, mu_0, var_0, form=form)
+    added = bool(should_add(score, model.n, alpha=alpha))
+    if added:
+        model = cmgp.refit(cmgp.add(model, beta, mu_h), **refit_kwargs)
+    return model, score, added
