@@ -128,7 +128,7 @@ down by vertical friction, +13 % sliding force); impratio 10 (less soft-friction
 * Centre pushes translate straight in both (errors well under 1 mm, mostly the start-up: MuJoCo's
   soft contacts need a fraction of a mm of penetration before the object moves).
 * Oblique pushes (14 deg off a face normal, finger sticking) are where the positions differ by
-  up to 1.7 mm and the yaw by up to 4 deg. A sticking push aimed at the COM is neutrally stable
+  up to 1.7 mm and the yaw by up to 4.3 deg. A sticking push aimed at the COM is neutrally stable
   in yaw: the analytic twist is a pure translation (omega = r x v / c^2 = 0), while in MuJoCo the
   start-up transient, the 5 mm pad's contact point (offset r sin(14 deg) = 1.2 mm sideways from
   the point pusher's) and the soft contacts leave a small yaw that then persists, and the
