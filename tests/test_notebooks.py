@@ -23,6 +23,8 @@ pytest.importorskip("ipykernel")
 NB_DIR = pathlib.Path(__file__).resolve().parents[1] / "notebooks"
 CELL_TIMEOUT = 300  # s per cell (small mode runs in well under a minute per notebook)
 
+FIGURES = {"01_fit_superquadric.ipynb": 2, "02_filter_one_interaction.ipynb": 2,
+           "03_lifelong_loop.ipynb": 4, "04_learn_noise.ipynb": 2}  # inline PNG outputs
 # notebook -> {figure-of-merit name: (low, high)} (the bounds the notebook itself asserts)
 EXPECTED = {
     "01_fit_superquadric.ipynb": {
@@ -69,7 +71,7 @@ def test_notebook_runs(name, tmp_path, monkeypatch):
     assert not [o for o in outputs if o.output_type == "error"]
     images = [o for o in outputs if o.output_type in ("display_data", "execute_result")
               and "image/png" in o.get("data", {})]
-    assert images, f"{name} drew no figure"
+    assert len(images) == FIGURES[name], f"{name} drew {len(images)} figures, not {FIGURES[name]}"
     text = "".join(o.get("text", "") for o in outputs if o.output_type == "stream")
     assert "small mode" in text
     found = {k: float(v) for k, v in MERIT.findall(text)}
