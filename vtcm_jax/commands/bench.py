@@ -1,0 +1,72 @@
+"""``vtcm bench``: run the benchmark scripts of a source checkout (CPU sizes by default)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+
+from vtcm_jax.errors import InputError
+
+_HELP = """\
+Run the benchmark set in benchmarks/ (a source checkout is needed; the scripts are not part of
+the installed package): shape fit (EMS vs SciPy), render + log-likelihood (vs NumPy), dual
+filter (vs the NumPy loop filter), CM-GP (vs scikit-learn), push model and MJX rollouts. Each
+script times compilation and execution apart and writes benchmarks/results/NAME-BACKEND.json
+with the machine, device, versions and date. --quick runs small sizes (a minute or two on a
+laptop CPU); the default runs the CPU sizes of benchmarks/README.md; --gpu the GPU sizes.
+"""
+
+_SETS = {
+    "quick": [["bench_shape.py", "--sizes", "1,8", "--ref-clouds", "2"],
+              ["bench_render.py", "--sizes", "1,10"],
+              ["bench_filter.py", "--sizes", "1,10", "--ref-interactions", "1"],
+              ["bench_cmgp.py", "--quick"], ["bench_push.py"]],
+    "cpu": [["bench_shape.py", "--sizes", "1,64"],
+            ["bench_render.py", "--sizes", "1,100"],
+            ["bench_filter.py", "--sizes", "1,100", "--ref-interactions", "1"],
+            ["bench_cmgp.py"], ["bench_push.py"], ["bench_sim.py", "--sizes", "1,30"]],
+    "gpu": [["bench_shape.py", "--sizes", "1,64,1024"],
+            ["bench_render.py", "--sizes", "1,100,1000"],
+            ["bench_filter.py", "--sizes", "1,100,1000", "--ref-interactions", "1"],
+            ["bench_cmgp.py"], ["bench_push.py"], ["bench_sim.py", "--sizes", "1,30,1000"]],
+}
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("bench", help="run the benchmark set (source checkout)",
+                              description=_HELP,
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--quick", action="store_true", help="small sizes")
+    g.add_argument("--gpu", action="store_true", help="the GPU sizes")
+    p.add_argument("--only", default=None, help="comma-separated script names, e.g. filter,render")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    here = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    bdir = os.path.join(here, "benchmarks")
+    if not os.path.isfile(os.path.join(bdir, "harness.py")):
+        raise InputError("vtcm bench needs a source checkout (benchmarks/ next to vtcm_jax/); "
+                         "clone the repository and `pip install -e .`")
+    scripts = _SETS["quick" if args.quick else "gpu" if args.gpu else "cpu"]
+    if args.only:
+        want = {f"bench_{w.strip().removeprefix('bench_').removesuffix('.py')}.py"
+                for w in args.only.split(",")}
+        unknown = want - {s[0] for s in scripts}
+        if unknown:
+            raise InputError(f"--only: unknown benchmark(s) {', '.join(sorted(unknown))}")
+        scripts = [s for s in scripts if s[0] in want]
+    failed = []
+    for cmd in scripts:  # one process per script: separate compilation caches and memory
+        print(f"=== {' '.join(cmd)}", flush=True)
+        rc = subprocess.call([sys.executable, *cmd], cwd=bdir)
+        if rc:
+            failed.append(cmd[0])
+    if failed:
+        print(f"failed: {', '.join(failed)}", file=sys.stderr)
+        return 1
+    print(f"results in {os.path.join(bdir, 'results')}")
+    return 0
