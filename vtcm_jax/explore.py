@@ -93,8 +93,10 @@ def lifelong(data: LoopData, order, key, params: F.FilterParams, *, alpha=ALPHA,
         mu_h = res.means[-1, 3]
         s = surprise_mod.surprise(mu_h, mean0, var0, form=form)
         added = (s >= alpha) | (seen == 0)  # the first object is always added (A9)
-        gp_s = jax.lax.cond(added, lambda g: cmgp._add(g, beta, mu_h), lambda g: g, gp_s)
-        gp_s = cmgp._refit(gp_s, None, bounds, n_steps=gp_steps)
+        # only a changed dataset needs a refit (a real branch unless vmapped over orders)
+        gp_s = jax.lax.cond(
+            added, lambda g: cmgp._refit(cmgp._add(g, beta, mu_h), None, bounds, n_steps=gp_steps),
+            lambda g: g, gp_s)
         gp_all = cmgp._refit(cmgp._add(gp_all, beta, mu_h), None, bounds, n_steps=gp_steps)
         seen = seen + 1
         out = dict(prior_mean=mean0, prior_var=var0, mass_mean=res.means[:, 3],
