@@ -1,6 +1,6 @@
 """CM-GP fit and predict times against scikit-learn at dataset sizes n (capacity 64).
 
-    python benchmarks/bench_cmgp.py                 # n = 10, 30, 64; batch of 32 datasets
+    python benchmarks/bench_cmgp.py                 # n = 10, 30, 64 (+ batch of 32 on GPU)
     python benchmarks/bench_cmgp.py --sizes 10 30 --batch 0 --quick
 
 Fit: ours is L-BFGS (30 iterations) from 9 starts vmapped (restart grid + warm start), on the
@@ -62,11 +62,15 @@ def _sklearn(Xs, y, restarts):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[10, 30, 64])
-    ap.add_argument("--batch", type=int, default=32, help="datasets in the vmapped refit (0: off)")
+    ap.add_argument("--batch", type=int, default=None,
+                    help="datasets in the vmapped refit (0: off; default 32 on GPU, 0 on CPU, "
+                         "where the batched while loops of L-BFGS are slow)")
     ap.add_argument("--queries", type=int, default=256)
     ap.add_argument("--quick", action="store_true", help="fewer repeats")
     a = ap.parse_args(argv)
     reps = 2 if a.quick else 5
+    if a.batch is None:
+        a.batch = 0 if jax.default_backend() == "cpu" else 32
     b = Bench("cmgp")
     Xq, _ = _data(a.queries, seed=99)
     for n in a.sizes:
