@@ -1,7 +1,8 @@
 """MJX push scenes: sliding force, MJX vs CPU MuJoCo, ray-cast images, clouds, CLI.
 
-MJX compiles slowly on a CPU, so one module fixture runs every program once (two boxes, two
-1.5 s pushes, observation images and initial views) and the CLI test reuses those shapes.
+MJX compiles slowly on a CPU, so one module fixture runs the push program once (two boxes, two
+1.5 s pushes, observation images and initial views) and the CLI test reuses those shapes. The
+cylinder tests need no MJX program: images come from CPU MuJoCo's mj_multiRay.
 """
 
 from __future__ import annotations
@@ -15,10 +16,11 @@ import mujoco
 import numpy as np
 import pytest
 
+from vtcm_jax import camera as cam_mod
 from vtcm_jax.cli import main
 from vtcm_jax.logs import read_interaction
 from vtcm_jax.sim import dataset, rollout, scene
-from vtcm_jax.sim.objects import parse_spec
+from vtcm_jax.sim.objects import cylinder, paper30, parse_spec
 
 DURATION = 1.5
 SPEC = {"objects": [
@@ -187,3 +189,79 @@ def test_cloud_noise_uses_the_key(sim):
     assert len(a) == len(clean) and 0.5e-3 < d.mean() < 2e-3
     with pytest.raises(ValueError, match="needs a PRNG key"):
         rollout.views_to_cloud(it.view_depth, cams, sigma_depth=1e-3)
+
+
+def _qpos(pose, pusher_xy=(0.6, 0.6)):
+    """Joint vector of the scene: object (x, y, z - h = 0, yaw), pad (x, y, spin)."""
+    return np.array([pose[0], pose[1], 0.0, pose[2], *pusher_xy, 0.0])
+
+
+def test_cylinder_views_and_observations_are_not_blank():
+    """mjx.ray lacks cylinders: the CPU caster gives a cloud on the cylinder's surface and
+    non-blank observation images (pad out of view: background elsewhere)."""
+    from vtcm_jax.explore import _initial_clouds
+
+    spec = cylinder("can", 0.033, 0.061, 0.37)
+    pose = np.array([0.01, -0.02, 0.4])
+    (cloud,) = _initial_clouds([spec], [pose], jax.random.key(0), 1500)
+    assert len(cloud) == 1500
+    p = cloud - np.array([pose[0], pose[1], scene.bottom_height(spec)])
+    r, z = np.linalg.norm(p[:, :2], axis=1), p[:, 2]
+    # each point on the side (r = R, |z| <= h) or on the top (z = h, r <= R), within 1 mm
+    side = (np.abs(r - 0.033) < 1e-3) & (np.abs(z) <= 0.061 + 1e-3)
+    top = (np.abs(z - 0.061) < 1e-3) & (r <= 0.033 + 1e-3)
+    assert np.all(side | top)
+    assert side.mean() > 0.2 and top.mean() > 0.2  # three views from above see both
+    # observation images of a short "push" (hand-made joint states: the object moves 1 cm)
+    (idx, group), = rollout.group_objects([spec])
+    q = np.stack([_qpos(pose + [0.005 * k, 0.0, 0.0]) for k in range(3)])
+    res = rollout.PushResult(None, None, None, jnp.asarray(q[None], jnp.float32))
+    cam = cam_mod.observation_camera((0.01, -0.02))
+    imgs = np.asarray(rollout.observations(group, jnp.array([0]), res,
+                                           rollout.stack_cameras([cam])))
+    assert imgs.shape == (1, 2, 64, 64)
+    for img in imgs[0]:
+        assert (img > 0).sum() > 200 and img.max() <= 1.0
+    assert not np.array_equal(imgs[0, 0], imgs[0, 1])  # the object moved between the frames
+
+
+def test_cpu_rays_match_mjx_ray_on_a_box(sim):
+    """The C caster (true-shape scene) and mjx.ray (the MJX model) see the same box."""
+    specs, pushes, _ = sim
+    (idx, group), = rollout.group_objects(specs)
+    poses = np.array([[0.01, 0.0, 0.3], [-0.02, 0.01, -0.7]])
+    # frames 0 (dropped by observations) and 1; the pad in view, clear of the object
+    q = np.stack([[_qpos(p, (0.0, -0.2))] * 2 for p in poses])
+    res = rollout.PushResult(None, None, None, jnp.asarray(q, jnp.float32))
+    cams = rollout.stack_cameras([cam_mod.observation_camera(), cam_mod.observation_camera()])
+    obj = jnp.array([1, 0])
+    a = np.asarray(rollout.observations(group, obj, res, cams, method="cpu"))
+    b = np.asarray(rollout.observations(group, obj, res, cams, method="mjx"))
+    assert (a > 0).sum() > 500
+    # the same pixels (a pixel whose centre ray grazes an edge may differ) and the same depth
+    assert ((a > 0) != (b > 0)).sum() <= 0.01 * (a > 0).sum()
+    both = (a > 0) & (b > 0)
+    np.testing.assert_allclose(a[both], b[both], atol=1e-4)  # float32 vs float64 rays
+    with pytest.raises(ValueError, match="box and ellipsoid"):
+        rollout.observations(rollout.group_objects([cylinder("c", 0.03, 0.03, 0.1)])[0][1],
+                             jnp.array([0]), res, cams, method="mjx")
+
+
+def test_paper30_shares_one_program():
+    """Every paper30 object maps onto the one shared MJX contact geometry (one group), and
+    its walls trace the true footprint: every wall's outer face lies on the polygon."""
+    specs = paper30()
+    assert len({s.group_key for s in specs}) == 1
+    for s in specs:
+        if scene.contact_kind(s) != "walls":
+            continue
+        seg = scene.wall_segments(s)
+        assert seg.shape == (scene.N_WALLS, 2, 2)
+        np.testing.assert_allclose(seg[1:, 0], seg[:-1, 1], atol=1e-12)  # a closed chain
+        np.testing.assert_allclose(seg[0, 0], seg[-1, 1], atol=1e-12)
+        from vtcm_jax.sim.objects import _polygon_radius, footprint_polygon
+
+        mid = seg.mean(1)
+        r = _polygon_radius(footprint_polygon(s), np.arctan2(mid[:, 1], mid[:, 0]))
+        # within 0.3 mm of the true section (superquadric sections lose < 24-gon corners)
+        assert np.all(np.abs(np.linalg.norm(mid, axis=1) - r) < 3e-4), s.name

@@ -158,7 +158,7 @@ def _initial_clouds(specs, pose0s, key, n_points: int):
     from vtcm_jax.sim import rollout
 
     clouds = [None] * len(specs)
-    for idx, group in rollout.group_objects(specs):  # one compiled program per object type
+    for idx, group in rollout.group_objects(specs):  # CPU MuJoCo rays: nothing to compile
         views = [cam_mod.initial_view_cameras(tuple(pose0s[i][:2])) for i in idx]
         cams = rollout.stack_cameras([rollout.stack_cameras(v) for v in views])
         far = np.array([0.6, 0.6])  # the pusher waits out of every view
@@ -189,7 +189,7 @@ def prepare(specs, *, seed: int = 0, n_points: int = 2048, sigma_force: float = 
 
     Per object: a seeded random yaw at the table centre, three initial views fused into PC_0,
     a batched EMS fit of all clouds, a push chosen on the fitted boundary, then the pushes in MJX
-    (batched per object type) with 64 x 64 ray-cast observations and the pad's force reading
+    (batched, one compiled program) with 64 x 64 ray-cast observations and the pad's force reading
     (Gaussian sensor noise ``sigma_force`` N, ``sigma_depth`` m).
     """
     from vtcm_jax import push as push_model

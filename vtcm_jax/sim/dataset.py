@@ -1,5 +1,5 @@
-"""Simulated interactions: choose pushes, run them in MJX (batched per object type), render the
-views and package :class:`vtcm_jax.logs.Interaction` records.
+"""Simulated interactions: choose pushes, run them in MJX (batched, one compiled program), render
+the views and package :class:`vtcm_jax.logs.Interaction` records.
 
 Pushes (the paper's push affordance, on the true footprint): the object starts at the table
 centre ``(0, 0)`` with a seeded random yaw; push k of K contacts the footprint boundary at the
@@ -70,8 +70,9 @@ def run_pushes(specs, pushes: list[Push], *, key, duration=5.0, dt=rollout.DT, s
                sigma_depth=0.0, n_points=2000, progress=None):
     """Run ``pushes`` and yield ``(push, Interaction)`` one by one.
 
-    Pushes are grouped by object type and run in fixed-size batches of ``batch`` (the last one
-    padded), so each type compiles once. ``key`` (a JAX PRNG key) drives the sensor noise
+    Pushes are grouped by ``group_key`` (one group: every object shares the MJX contact
+    geometry) and run in fixed-size batches of ``batch`` (the last one padded), so the push
+    program compiles once. ``key`` (a JAX PRNG key) drives the sensor noise
     (``sigma_force`` N, ``sigma_depth`` m, Gaussian) and the cloud subsampling.
     ``progress(n)`` is called after each batch with the number of finished pushes.
     """

@@ -63,7 +63,7 @@ class ObjectSpec:
     friction: float = MU_TABLE  # table-object friction
     vertices: np.ndarray | None = None  # [V, 3] convex mesh vertices, object frame (mesh only)
     footprint: np.ndarray | None = None  # [P, 2] polygon of the z = 0 footprint (mesh only)
-    mesh_key: str = ""  # identical meshes share one compiled program
+    mesh_key: str = ""  # identifies the mesh (identical meshes have equal keys)
 
     @property
     def inertia(self) -> np.ndarray:
@@ -86,8 +86,11 @@ class ObjectSpec:
 
     @property
     def group_key(self) -> tuple:
-        """Objects with the same key share one compiled MJX program (sizes and masses are data)."""
-        return (self.geom, self.mesh_key)
+        """Objects with the same key share one compiled MJX program (sizes and masses are data).
+
+        Every object has the same key: the ``"mjx"`` scene variant gives all of them one shared
+        contact geometry (see :mod:`vtcm_jax.sim.scene`)."""
+        return ("mjx",)
 
 
 # ----------------------------------------------------------------------------- geometry helpers
@@ -199,8 +202,7 @@ def ellipsoid(name, semi_axes, mass, friction=MU_TABLE) -> ObjectSpec:
 def superquadric(name, eps1, eps2, semi_axes, mass, friction=MU_TABLE) -> ObjectSpec:
     beta = (float(eps1), float(eps2)) + tuple(float(x) for x in semi_axes)
     v = sq_vertices(beta)
-    # meshes of one (eps1, eps2) differ by an axis scaling, but MJX keys programs by mesh id:
-    # only identical meshes share a program
+    # the mesh is for the images and the inertia; MJX pushes the shared contact geometry
     key = "sq:" + ",".join(f"{b:.5f}" for b in beta)
     spec = _from_vertices(name, "superquadric", v, mass, friction, key)
     return dataclasses.replace(spec, beta=beta)

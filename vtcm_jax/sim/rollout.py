@@ -1,23 +1,34 @@
 """Batched MJX pushes and MuJoCo ray-cast images.
 
-One :class:`SimGroup` per object *type* (same MuJoCo geom types and mesh): every object's scene
-is compiled and put on the device with ``mjx.put_model``, and the model leaves that differ
-between objects (``body_mass``, ``body_inertia``, ``geom_size``, ``geom_pos`` of the supports,
-``geom_rbound``, ``geom_friction``, ...) are stacked into arrays ``[n_objects, ...]``; the rest
-is shared. A batch element picks its object by index, so objects of one type share one
-compiled program (sizes and masses are data).
+All objects share one :class:`SimGroup` (the ``"mjx"`` scene variant gives every object the same
+contact geometry, :mod:`vtcm_jax.sim.scene`): every object's scene is compiled and put on the
+device with ``mjx.put_model``, and the model leaves that differ between objects (``body_mass``,
+``body_inertia``, ``geom_size``, ``geom_pos``, ``geom_quat``, ``geom_rbound``, ...) are stacked
+into arrays ``[n_objects, ...]``; the rest is shared. A batch element picks its object by index,
+so all objects share one compiled program (shapes, sizes and masses are data).
 
 Per batch element (written for one, vmapped): the object starts at ``pose0`` resting on its
-supports, the pusher (mocap) is placed so that the front of its sphere is at
-``contact_point`` at the object's centre height, and moves as ``contact_point + direction *
-speed * t``. Each 0.1 s control step runs ``n_sub`` physics steps; the pad force sensor is
-averaged over them (force of the pusher on the object, world frame, during the step).
+supports, the pusher is placed so that the front of its sphere is at ``contact_point`` at the
+object's centre height, and moves as ``contact_point + direction * speed * t``. Each 0.1 s
+control step runs ``n_sub`` physics steps; the pad's servo force is averaged over them (force
+of the pusher on the object, world frame, during the step).
 
-Images come from MuJoCo itself, ray casting with :func:`mujoco.mjx.ray` through the pixel
-centres of a :class:`vtcm_jax.camera.Camera` (no GL needed): camera-frame depth ``Z`` is
-encoded as ``(z_far - Z) / (z_far - z_near)`` clipped to [0, 1] where the ray's first hit is
-the object's shape geom, background 0 for any other hit (table, pusher) or none (A15, depth
-option). Initial views give world points of the object (the first hits on its shape geom).
+Images come from MuJoCo itself, ray casting through the pixel centres of a
+:class:`vtcm_jax.camera.Camera` (no GL needed): camera-frame depth ``Z`` is encoded as
+``(z_far - Z) / (z_far - z_near)`` clipped to [0, 1] where the ray's first hit is the object's
+shape geom, background 0 for any other hit (table, pusher) or none (A15, depth option). Initial
+views give world points of the object (the first hits on its shape geom). Two casters:
+
+* ``"cpu"``: ``mujoco.mj_multiRay`` (C) on the ``"mujoco"`` scene variant (true shape geom)
+  after ``mj_kinematics`` at the simulated ``qpos``; geom groups shape / table / pusher, static
+  geoms included. Works for every geom type, needs no compilation; a host loop over frames.
+* ``"mjx"``: :func:`mujoco.mjx.ray` on the device (vmapped over pixels and frames), for boxes
+  and ellipsoids only (MJX 3.17's ray has no cylinder, and the ``"mjx"`` variant carries no
+  true meshes).
+
+``method="auto"`` uses ``"mjx"`` on an accelerator when every object of the batch allows it,
+else ``"cpu"`` (on a CPU backend the C caster is faster and compiles nothing:
+benchmarks/bench_sim_rays.py).
 """
 
 from __future__ import annotations
@@ -57,6 +68,8 @@ class SimGroup:
     """Objects sharing one compiled MJX program. Build with :func:`make_group`."""
 
     def __init__(self, specs, mjms, treedef, const_leaves, stacked, varying):
+        import mujoco
+
         self.specs = list(specs)
         self.mjm = mjms[0]
         self.mjms = mjms
@@ -65,10 +78,22 @@ class SimGroup:
         self.stacked = stacked  # tuple of [n_obj, ...] arrays
         self.varying = varying  # leaf indices that vary
         self.height = jnp.asarray([scene.bottom_height(s) for s in specs], jnp.float32)
-        import mujoco
-
-        self.shape_geom = mujoco.mj_name2id(self.mjm, mujoco.mjtObj.mjOBJ_GEOM, "shape")
+        gid = lambda m, n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)
+        # geoms that mjx.ray may report as the object (the unused one is parked out of view)
+        self.ray_geoms = (gid(self.mjm, "c_box"), gid(self.mjm, "c_ell"))
         self.spin_joint = mujoco.mj_name2id(self.mjm, mujoco.mjtObj.mjOBJ_JOINT, "spin")
+        self.mjx_rays = np.array([s.geom in ("box", "ellipsoid") for s in specs])
+        self._render = [None] * len(specs)  # CPU MuJoCo ("mujoco" variant), built when needed
+
+    def render_model(self, i: int):
+        """``(MjModel, MjData, shape geom id)`` of object ``i``'s true-shape scene (CPU rays)."""
+        if self._render[i] is None:
+            import mujoco
+
+            m = scene.build_model(self.specs[i])
+            self._render[i] = (m, mujoco.MjData(m),
+                               mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "shape"))
+        return self._render[i]
 
     def model(self, leaves):
         """The MJX model of one object from its varying leaves (a tuple, one object's slice)."""
@@ -89,7 +114,11 @@ def make_group(specs: list[ObjectSpec]) -> SimGroup:
     keys = {s.group_key for s in specs}
     if len(keys) != 1:
         raise ValueError(f"objects of different types in one group: {sorted(keys)}")
-    mjms = [scene.build_model(s) for s in specs]
+    mjms = [scene.build_model(s, variant="mjx") for s in specs]
+    for m in mjms:
+        # MuJoCo flags geoms at their body's origin as "same frame" (static metadata in MJX);
+        # which contact geoms sit at the origin differs by object, so compute every frame
+        m.geom_sameframe[:] = 0
     models = [mjx.put_model(m) for m in mjms]
     # a NumPy copy of geom_rbound kept for height-field collisions only (there are none here);
     # it is static metadata, so make it identical across the group
@@ -121,7 +150,7 @@ def _spec_key(s: ObjectSpec) -> tuple:
 
 
 def group_objects(specs: list[ObjectSpec]) -> list[tuple[list[int], SimGroup]]:
-    """Partition ``specs`` by type: ``[(indices into specs, SimGroup), ...]``.
+    """Partition ``specs`` by ``group_key`` (today one group): ``[(indices, SimGroup), ...]``.
 
     Groups are cached by their specs, so calling again with equal specs reuses the compiled
     programs."""
@@ -226,8 +255,8 @@ def _kinematics(group: SimGroup, leaves, qpos):
 
 
 def depth_image(group: SimGroup, leaves, qpos, cam: cam_mod.Camera):
-    """Camera-frame depth ``Z [H, W]`` of the object (m; 0 where the first hit is not the
-    object's shape geom)."""
+    """Camera-frame depth ``Z [H, W]`` of a box or ellipsoid object by :func:`mujoco.mjx.ray`
+    on the ``"mjx"`` model (m; 0 where the first hit is not the object)."""
     from mujoco import mjx
 
     m, d = _kinematics(group, leaves, qpos)
@@ -236,8 +265,63 @@ def depth_image(group: SimGroup, leaves, qpos, cam: cam_mod.Camera):
     dist, gid = jax.vmap(lambda v: mjx.ray(m, d, origin, v, geomgroup=scene.RAY_GROUPS))(rays)
     axis = cam.R_cw[2]  # optical axis in the world
     Z = dist * (rays @ axis)
-    hit = (gid == group.shape_geom) & (dist > 0)
+    hit = ((gid == group.ray_geoms[0]) | (gid == group.ray_geoms[1])) & (dist > 0)
     return jnp.where(hit, Z, 0.0).reshape(cam.height, cam.width)
+
+
+_RAY_GROUPS = np.asarray(scene.RAY_GROUPS, np.uint8)
+
+
+def _camera_rays(cam: cam_mod.Camera):
+    """``(origin [3], unit rays [N, 3], Z per unit distance [N])`` in float64 for mj_multiRay."""
+    rays = np.asarray(cam_mod.pixel_rays(cam), np.float64).reshape(-1, 3)
+    return (np.asarray(cam.position, np.float64), np.ascontiguousarray(rays),
+            rays @ np.asarray(cam.R_cw, np.float64)[2])
+
+
+def depth_images_cpu(group: SimGroup, i: int, qpos, cams: list) -> np.ndarray:
+    """Depth images ``[F, H, W]`` (float32, m, 0 off the object) of object ``i`` by CPU MuJoCo:
+    frame f puts the true-shape scene at ``qpos[f] [7]``, runs ``mj_kinematics`` and casts the
+    pixel rays of ``cams[f]`` (a list of Cameras, or one for every frame) with
+    ``mj_multiRay``. Host-side: the frames are a Python loop, the pixels one C call each."""
+    import mujoco
+
+    m, d, shape = group.render_model(i)
+    qpos = np.asarray(qpos, np.float64)
+    if len(qpos) == 0:
+        raise ValueError("depth_images_cpu needs at least one frame")
+    if isinstance(cams, cam_mod.Camera):
+        cams = [cams] * len(qpos)
+    out = None
+    last = None
+    for f, (q, cam) in enumerate(zip(qpos, cams, strict=True)):
+        if cam is not last:  # consecutive frames of one push share the camera
+            origin, rays, zs = _camera_rays(cam)
+            n = len(rays)
+            gid, dist = np.zeros(n, np.int32), np.zeros(n, np.float64)
+            last = cam
+        if out is None:
+            out = np.zeros((len(qpos), cam.height, cam.width), np.float32)
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_multiRay(m, d, origin, rays.reshape(-1), _RAY_GROUPS, 1, -1, gid, dist, None,
+                           n, 1e3)
+        out[f] = np.where((gid == shape) & (dist > 0), dist * zs, 0.0).reshape(cam.height,
+                                                                                 cam.width)
+    return out
+
+
+def _use_mjx(group: SimGroup, obj, method: str) -> bool:
+    if method not in ("auto", "mjx", "cpu"):
+        raise ValueError(f"unknown ray method {method!r}")
+    ok = bool(np.all(group.mjx_rays[np.asarray(obj)]))
+    if method == "mjx" and not ok:
+        raise ValueError("mjx.ray handles box and ellipsoid objects only")
+    return method == "mjx" or (method == "auto" and ok and jax.default_backend() != "cpu")
+
+
+def _unstack(cams: cam_mod.Camera, b: int) -> cam_mod.Camera:
+    return jax.tree_util.tree_map(lambda x: x[b], cams)
 
 
 def encode_depth(Z, cam: cam_mod.Camera):
@@ -256,13 +340,25 @@ def _observations(group, stacked, obj, qpos, cam):
     return jax.vmap(one)(leaves, qpos, cam)
 
 
+@jax.jit
+def _encode_batch(Z, cams):
+    return jax.vmap(lambda z, c: jax.vmap(lambda zz: encode_depth(zz, c))(z))(Z, cams)
+
+
 def observations(group: SimGroup, obj, result: PushResult, cams: cam_mod.Camera,
-                 *, key=None, sigma_depth: float = 0.0):
+                 *, key=None, sigma_depth: float = 0.0, method: str = "auto"):
     """Observation images ``[B, T, H, W]`` at steps 1..T (``cams`` batched over B).
 
     Optional depth noise (m, Gaussian on object pixels; needs ``key``) is added before encoding.
+    ``method``: ``"auto"``, ``"cpu"`` or ``"mjx"`` (module docstring).
     """
-    imgs = _observations(group, group.stacked, obj, result.qpos[:, 1:], cams)
+    if _use_mjx(group, obj, method):
+        imgs = _observations(group, group.stacked, obj, result.qpos[:, 1:], cams)
+    else:
+        obj_np, q = np.asarray(obj), np.asarray(result.qpos[:, 1:])
+        Z = np.stack([depth_images_cpu(group, int(obj_np[b]), q[b], _unstack(cams, b))
+                      for b in range(len(obj_np))])  # a host loop over the batch
+        imgs = _encode_batch(jnp.asarray(Z), cams)
     if sigma_depth > 0:
         if key is None:
             raise ValueError("sigma_depth > 0 needs a PRNG key")
@@ -282,10 +378,17 @@ def _views(group, stacked, obj, qpos, cams):
     return jax.vmap(one)(leaves, qpos, cams)
 
 
-def initial_views(group: SimGroup, obj, qpos0, cams: cam_mod.Camera):
+def initial_views(group: SimGroup, obj, qpos0, cams: cam_mod.Camera, *, method: str = "auto"):
     """Depth images ``[B, V, H, W]`` (m, 0 off the object) of the initial views; ``qpos0
     [B, 7]`` (e.g. ``PushResult.qpos[:, 0]``), ``cams`` batched ``[B, V]``."""
-    return _views(group, group.stacked, obj, qpos0, cams)
+    if _use_mjx(group, obj, method):
+        return _views(group, group.stacked, obj, qpos0, cams)
+    obj_np, q = np.asarray(obj), np.asarray(qpos0)
+    V = cams.K.shape[1]
+    return np.stack([
+        depth_images_cpu(group, int(obj_np[b]), np.repeat(q[b][None], V, 0),
+                         [_unstack(_unstack(cams, b), v) for v in range(V)])
+        for b in range(len(obj_np))])
 
 
 def views_to_cloud(depths, cams: list[cam_mod.Camera], *, n_points: int = 2000, key=None,

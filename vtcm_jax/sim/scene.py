@@ -47,6 +47,25 @@ with ``impratio = 10``: MuJoCo's soft friction lets a sticking contact creep und
 load; at the default ``impratio = 1`` a push 14 deg off a face normal drifted 3-5.5 mm from the
 analytic prediction in 5 s, growing with the mass, and ``impratio = 10`` cut that to 0.4-1.3 mm
 (benchmarks/validate_push.py).
+
+Two variants of the scene (same bodies and joints, so the same ``qpos``):
+
+* ``"mujoco"`` (:func:`build_model` default): the object's true geom (box, cylinder, ellipsoid or
+  convex mesh) is the shape geom. CPU MuJoCo uses it for physics checks and ray-cast images.
+* ``"mjx"``: one contact geometry shared by every object, so that all objects run in ONE
+  compiled MJX program (MJX compiles a program per geom-type set and per mesh, ~30 s each on a
+  CPU). The body carries a box ``c_box``, a cylinder ``c_cyl``, an ellipsoid ``c_ell`` and
+  ``N_WALLS`` thin boxes ``wall*``; per object the geoms that represent it sit at the body and
+  the others are parked ``PARK_Z`` above it, out of the pad's reach (positions and sizes are
+  model data, not program structure). Boxes, cylinders and ellipsoids use their own primitive;
+  meshes whose z = 0 section is a circle (superquadrics with eps2 = 1, ax = ay) the cylinder of
+  that radius and height; every other mesh (prisms, superquadric intermediates, files) the walls:
+  the z = 0 section polygon (collinear vertices removed) split into ``N_WALLS`` edge segments,
+  each the outer face of a box ``WALL_THICKNESS`` deep, as tall as the object. The pad sits at
+  the centre height, where the surface of every object here is vertical (the superquadric's
+  section at z = 0 is its widest), so it touches the same curve as on the true shape; the
+  mass, inertia and supports come from the true shape in both variants. Ray-cast images always
+  use the true shape (``"mujoco"`` variant, or the primitives themselves under mjx.ray).
 """
 
 from __future__ import annotations
@@ -65,7 +84,11 @@ KV = 200.0  # N s/m, critical damping 2 sqrt(KP PAD_MASS)
 IMPRATIO = 10.0  # friction 10x stiffer than normal: less creep at the finger (see docstring)
 MU_R = 0.5
 GROUP_SHAPE, GROUP_TABLE, GROUP_PUSHER, GROUP_SUPPORT = 0, 1, 2, 3
+GROUP_HIDDEN = 4  # MJX contact geoms that the cameras must not see (walls, cylinder)
 RAY_GROUPS = (1, 1, 1, 0, 0, 0)  # what the cameras see: shape, table, pusher (not the supports)
+N_WALLS = 24  # wall boxes of the "mjx" contact geometry (hexagon 6 x 4, octagon 8 x 3, ...)
+WALL_THICKNESS = 0.004  # m, depth of a wall box (its inner face is never touched)
+PARK_Z = 5.0  # m above the object: where unused contact geoms of the "mjx" variant wait
 
 
 def support_points(spec: ObjectSpec, n: int = N_SUPPORT) -> np.ndarray:
@@ -104,6 +127,96 @@ def bottom_height(spec: ObjectSpec) -> float:
     return float(spec.size[2] if spec.geom in ("box", "ellipsoid") else spec.size[1])
 
 
+def contact_kind(spec: ObjectSpec) -> str:
+    """Which contact geometry of the ``"mjx"`` variant stands for ``spec``: ``"box"``,
+    ``"cylinder"``, ``"ellipsoid"`` or ``"walls"`` (module docstring)."""
+    if spec.geom in ("box", "cylinder", "ellipsoid"):
+        return spec.geom
+    e1, e2, ax, ay, _ = spec.beta
+    if spec.kind == "superquadric" and abs(e2 - 1.0) < 1e-9 and abs(ax - ay) < 1e-9:
+        return "cylinder"
+    return "walls"
+
+
+def _simplify(poly: np.ndarray, tol: float = 1e-4) -> np.ndarray:
+    """Drop vertices where the polygon does not turn (|sin(turn)| < tol): sections of meshes
+    carry extra collinear points where the cut crosses a triangulated face."""
+    while len(poly) > 3:
+        a, b = np.roll(poly, 1, 0) - poly, np.roll(poly, -1, 0) - poly
+        sin = (a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]) / (
+            np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
+        k = int(np.argmin(np.abs(sin)))
+        if abs(sin[k]) >= tol:
+            break
+        poly = np.delete(poly, k, 0)
+    return poly
+
+
+def wall_segments(spec: ObjectSpec, n: int = N_WALLS) -> np.ndarray:
+    """The ``n`` boundary segments ``[n, 2, 2]`` (start, end; counter-clockwise, object frame)
+    that the wall boxes' outer faces cover: the footprint polygon without collinear vertices;
+    with more than ``n`` corners the least-turning ones are dropped (the section then loses at
+    most a sliver at a nearly straight stretch), with fewer the edges are split, each into a
+    number of equal parts proportional to its length (largest remainder, at least one)."""
+    poly = _simplify(np.asarray(footprint_polygon(spec), dtype=np.float64))
+    while len(poly) > n:  # Visvalingam: drop the corner of least triangle area
+        a, b = np.roll(poly, 1, 0) - poly, np.roll(poly, -1, 0) - poly
+        poly = np.delete(poly, int(np.argmin(np.abs(a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]))), 0)
+    ends = np.roll(poly, -1, 0)
+    length = np.linalg.norm(ends - poly, axis=1)
+    parts = np.ones(len(poly), int)
+    share = (n - len(poly)) * length / length.sum()
+    parts += np.floor(share).astype(int)
+    rest = n - parts.sum()
+    parts[np.argsort(-(share - np.floor(share)))[:rest]] += 1
+    segs = []
+    for a, b, k in zip(poly, ends, parts, strict=True):  # <= n edges, host-side
+        t = np.linspace(0.0, 1.0, k + 1)[:, None]
+        pts = a + t * (b - a)
+        segs += [(pts[j], pts[j + 1]) for j in range(k)]
+    return np.asarray(segs)
+
+
+def _yaw_quat(a: float) -> np.ndarray:
+    return np.array([np.cos(a / 2), 0.0, 0.0, np.sin(a / 2)])
+
+
+def _mjx_shape_geoms(spec: ObjectSpec, common: str) -> str:
+    """The shared contact geometry of the ``"mjx"`` variant (module docstring)."""
+    kind = contact_kind(spec)
+    h = bottom_height(spec)
+    park = f"0 0 {PARK_Z}"
+    hid = common.replace(f'group="{GROUP_SHAPE}"', f'group="{GROUP_HIDDEN}"')
+    out = []
+    # the primitives: box and ellipsoid stay visible to mjx.ray (group 0), which casts them
+    size = spec.size if kind == "box" else (0.01, 0.01, 0.01)
+    out.append(f'<geom name="c_box" type="box" size="{_f(size)}" '
+               f'pos="{"0 0 0" if kind == "box" else park}" {common}/>')
+    size = spec.size if kind == "ellipsoid" else (0.01, 0.01, 0.01)
+    out.append(f'<geom name="c_ell" type="ellipsoid" size="{_f(size)}" '
+               f'pos="{"0 0 0" if kind == "ellipsoid" else park}" {common}/>')
+    if kind == "cylinder":
+        size = spec.size if spec.geom == "cylinder" else (spec.beta[2], spec.beta[4])
+    else:
+        size = (0.01, 0.01)
+    out.append(f'<geom name="c_cyl" type="cylinder" size="{_f(size)}" '
+               f'pos="{"0 0 0" if kind == "cylinder" else park}" {hid}/>')
+    if kind == "walls":
+        segs = wall_segments(spec)
+    else:  # parked: any valid boxes
+        segs = np.tile(np.array([[[0.01, -0.01], [0.01, 0.01]]]), (N_WALLS, 1, 1))
+    for i, (a, b) in enumerate(segs):
+        e = b - a
+        half = 0.5 * np.linalg.norm(e)
+        normal = np.array([e[1], -e[0]]) / (2 * half)  # outward (counter-clockwise polygon)
+        c = 0.5 * (a + b) - WALL_THICKNESS / 2 * normal
+        z = 0.0 if kind == "walls" else PARK_Z
+        out.append(f'<geom name="wall{i}" type="box" size="{half:.9g} {WALL_THICKNESS / 2:.9g} '
+                   f'{h:.9g}" pos="{_f([c[0], c[1], z])}" '
+                   f'quat="{_f(_yaw_quat(np.arctan2(e[1], e[0])))}" {hid}/>')
+    return "\n      ".join(out)
+
+
 def _f(v) -> str:
     return " ".join(f"{float(x):.9g}" for x in np.ravel(v))
 
@@ -118,8 +231,12 @@ def _mj_camera(name, cam) -> str:
             f'fovy="{fovy:.6g}"/>')
 
 
-def scene_xml(spec: ObjectSpec, *, mu_r: float = MU_R, timestep: float = TIMESTEP) -> str:
-    """MJCF text of the scene for one object at the origin (pose and pusher set at run time)."""
+def scene_xml(spec: ObjectSpec, *, mu_r: float = MU_R, timestep: float = TIMESTEP,
+              variant: str = "mujoco") -> str:
+    """MJCF text of the scene for one object at the origin (pose and pusher set at run time);
+    ``variant`` ``"mujoco"`` (the true shape geom) or ``"mjx"`` (the shared contact geometry)."""
+    if variant not in ("mujoco", "mjx"):
+        raise ValueError(f"unknown scene variant {variant!r}")
     from vtcm_jax import camera
 
     h = bottom_height(spec)
@@ -128,7 +245,9 @@ def scene_xml(spec: ObjectSpec, *, mu_r: float = MU_R, timestep: float = TIMESTE
     asset, shape = '<material name="plain" rgba="1 1 1 1"/>', ""
     common = (f'group="{GROUP_SHAPE}" contype="2" conaffinity="2" condim="3" priority="0" '
               f'friction="{spec.friction:.6g} 0.005 0.0001" rgba="0.8 0.3 0.2 1"')
-    if spec.geom == "mesh":
+    if variant == "mjx":
+        shape = _mjx_shape_geoms(spec, common)
+    elif spec.geom == "mesh":
         asset += f'<mesh name="shape" vertex="{_f(spec.vertices)}"/>'
         shape = f'<geom name="shape" type="mesh" mesh="shape" {common}/>'
     else:
@@ -179,7 +298,7 @@ def scene_xml(spec: ObjectSpec, *, mu_r: float = MU_R, timestep: float = TIMESTE
 
 
 def build_model(spec: ObjectSpec, **kw):
-    """Compiled ``mujoco.MjModel`` of the scene for ``spec``."""
+    """Compiled ``mujoco.MjModel`` of the scene for ``spec`` (keywords of :func:`scene_xml`)."""
     import mujoco
 
     return mujoco.MjModel.from_xml_string(scene_xml(spec, **kw))
