@@ -43,25 +43,44 @@ def numpy_reference(model, obs, truth, params, n_ref: int, steps: int, C: int) -
         prior_cov = np.diag([1e-6, 1e-6, 1e-4, 0.0625])
         t0 = time.perf_counter()
         run_filter_numpy(
-            t.beta, float(m.push.c), m.cloud, m.pose0, prior_mean, prior_cov, m.pusher,
-            o.vision.reshape(steps, cam.height, cam.width), o.touch,
-            (cam.K, cam.R_cw, cam.t_cw, cam.height, cam.width, float(cam.z_near),
-             float(cam.z_far)),
-            np.asarray(params.q_diag), float(params.sigma_vision), float(params.sigma_touch),
-            float(m.push.mu), float(m.push.mu_r), float(m.push.g), float(m.dt), C,
-            np.random.default_rng(i))
+            t.beta,
+            float(m.push.c),
+            m.cloud,
+            m.pose0,
+            prior_mean,
+            prior_cov,
+            m.pusher,
+            o.vision.reshape(steps, cam.height, cam.width),
+            o.touch,
+            (cam.K, cam.R_cw, cam.t_cw, cam.height, cam.width, float(cam.z_near), float(cam.z_far)),
+            np.asarray(params.q_diag),
+            float(params.sigma_vision),
+            float(params.sigma_touch),
+            float(m.push.mu),
+            float(m.push.mu_r),
+            float(m.push.g),
+            float(m.dt),
+            C,
+            np.random.default_rng(i),
+        )
         total += time.perf_counter() - t0
     return total / (n_ref * steps)
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--sizes", default="1,100,1000", help="comma-separated batch sizes")
     ap.add_argument("--points", type=int, default=2048)
     ap.add_argument("--sigma-points", type=int, default=100)
     ap.add_argument("--steps", type=int, default=50)
-    ap.add_argument("--ref-interactions", type=int, default=2,
-                    help="interactions the NumPy reference is timed on (0 skips it)")
+    ap.add_argument(
+        "--ref-interactions",
+        type=int,
+        default=2,
+        help="interactions the NumPy reference is timed on (0 skips it)",
+    )
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
 
@@ -71,21 +90,33 @@ def main():
     sizes = [int(s) for s in args.sizes.split(",")]
     ref_step_s = None
     for n in sizes:
-        model, obs, truth = S.make_interactions(jax.random.PRNGKey(n), n, steps=args.steps,
-                                                n_points=args.points)
+        model, obs, truth = S.make_interactions(
+            jax.random.PRNGKey(n), n, steps=args.steps, n_points=args.points
+        )
         prior = S.priors(truth.poses[:, 0], jnp.full(n, 0.5), jnp.full(n, 0.0625))
         keys = jax.random.split(jax.random.PRNGKey(0), n)
         fn = lambda p, o, m, k: E.estimate_batch(p, o, m, params, keys=k, options=opts)
         compile_s, run_s = b.time_jax(fn, prior, obs, model, keys, repeats=args.repeats)
         if ref_step_s is None and args.ref_interactions > 0:
-            ref_step_s = numpy_reference(model, obs, truth, params, args.ref_interactions,
-                                         args.steps, args.sigma_points)
+            ref_step_s = numpy_reference(
+                model, obs, truth, params, args.ref_interactions, args.steps, args.sigma_points
+            )
         steps_per_s = n * args.steps / run_s
-        row = dict(batch=n, sigma_points=args.sigma_points, points=args.points, steps=args.steps,
-                   compile_s=compile_s, run_s=run_s, interaction_steps_per_s=steps_per_s)
+        row = dict(
+            batch=n,
+            sigma_points=args.sigma_points,
+            points=args.points,
+            steps=args.steps,
+            compile_s=compile_s,
+            run_s=run_s,
+            interaction_steps_per_s=steps_per_s,
+        )
         if ref_step_s is not None:
-            row.update(numpy_step_s=ref_step_s, numpy_steps_per_s=1.0 / ref_step_s,
-                       speedup_vs_numpy=steps_per_s * ref_step_s)
+            row.update(
+                numpy_step_s=ref_step_s,
+                numpy_steps_per_s=1.0 / ref_step_s,
+                speedup_vs_numpy=steps_per_s * ref_step_s,
+            )
         b.record(**row)
     b.save()
 

@@ -31,8 +31,18 @@ def environment() -> dict:
     """Machine, device and versions for the record."""
     dev = jax.devices()[0]
     vers = {}
-    for pkg in ("jax", "jaxlib", "numpy", "scipy", "optax", "tinygp", "mujoco", "mujoco-mjx",
-                "scikit-learn", "filterpy"):
+    for pkg in (
+        "jax",
+        "jaxlib",
+        "numpy",
+        "scipy",
+        "optax",
+        "tinygp",
+        "mujoco",
+        "mujoco-mjx",
+        "scikit-learn",
+        "filterpy",
+    ):
         try:
             vers[pkg] = metadata.version(pkg)
         except metadata.PackageNotFoundError:
@@ -54,8 +64,11 @@ class Bench:
         self.name = name
         self.env = environment()
         self.rows: list[dict] = []
-        print(f"# {name} on {self.env['backend']}:{self.env['device']} "
-              f"({self.env['cpu_count']} CPUs), jax {self.env['versions'].get('jax')}", flush=True)
+        print(
+            f"# {name} on {self.env['backend']}:{self.env['device']} "
+            f"({self.env['cpu_count']} CPUs), jax {self.env['versions'].get('jax')}",
+            flush=True,
+        )
 
     @staticmethod
     def time_jax(fn, *args, repeats: int = 5) -> tuple[float, float]:

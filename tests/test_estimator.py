@@ -43,16 +43,23 @@ def runs():
     params = F.default_params()
     keys = jax.random.split(jax.random.PRNGKey(1), N)
     pose0 = truth.poses[:, 0]
-    flat = E.estimate_batch(S.priors(pose0, jnp.full(N, 0.5), jnp.full(N, 0.0625)), obs, model,
-                            params, keys=keys)
+    flat = E.estimate_batch(
+        S.priors(pose0, jnp.full(N, 0.5), jnp.full(N, 0.0625)), obs, model, params, keys=keys
+    )
     n_compiled = F.run_batch._cache_size()
     rng = np.random.default_rng(0)
     prior_mean = gt * (1 + 0.05 * rng.normal(size=N))
-    cm = E.estimate_batch(S.priors(pose0, jnp.asarray(prior_mean), jnp.asarray((0.1 * gt) ** 2)),
-                          obs, model, params, keys=keys)
+    cm = E.estimate_batch(
+        S.priors(pose0, jnp.asarray(prior_mean), jnp.asarray((0.1 * gt) ** 2)),
+        obs,
+        model,
+        params,
+        keys=keys,
+    )
     assert F.run_batch._cache_size() == n_compiled, "second call with new values recompiled"
-    return dict(model=model, obs=obs, truth=truth, gt=gt, flat=flat, cm=cm, keys=keys,
-                params=params)
+    return dict(
+        model=model, obs=obs, truth=truth, gt=gt, flat=flat, cm=cm, keys=keys, params=params
+    )
 
 
 def test_final_mass_error_within_10_percent(runs):
@@ -62,7 +69,9 @@ def test_final_mass_error_within_10_percent(runs):
         err = np.abs(m - gt) / gt
         print(f"{name}: median final relative mass error {np.median(err):.3f}")
         assert np.median(err) <= 0.10
-    pose_err = np.linalg.norm(np.asarray(runs["flat"].means[:, -1, :2] - runs["truth"].poses[:, -1, :2]), axis=1)
+    pose_err = np.linalg.norm(
+        np.asarray(runs["flat"].means[:, -1, :2] - runs["truth"].poses[:, -1, :2]), axis=1
+    )
     assert np.median(pose_err) < 2e-3
 
 
@@ -91,7 +100,8 @@ def test_batch_equals_single_run(runs):
     take = lambda tree: jax.tree.map(lambda a: a[i], tree)
     pose0 = runs["truth"].poses[:, 0]
     prior = S.priors(pose0, jnp.full(N, 0.5), jnp.full(N, 0.0625))
-    single = jax.jit(E.estimate)(take(prior), take(runs["obs"]), take(runs["model"]),
-                                 runs["params"], key=runs["keys"][i])
+    single = jax.jit(E.estimate)(
+        take(prior), take(runs["obs"]), take(runs["model"]), runs["params"], key=runs["keys"][i]
+    )
     np.testing.assert_allclose(single.means, runs["flat"].means[i], rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(single.covs, runs["flat"].covs[i], rtol=1e-3, atol=1e-9)

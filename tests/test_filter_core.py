@@ -33,8 +33,12 @@ def _simulate(rng, mass, pose0, H, sv, st):
     poses = pose0 + np.arange(1, T + 1)[:, None] * np.asarray(VEL)
     vision = poses @ H.T + sv * rng.normal(size=(T, H.shape[0]))
     touch = np.stack([GAIN * mass, -0.5 * GAIN * mass]) + st * rng.normal(size=(T, 2))
-    obs = F.Observations(jnp.asarray(vision, jnp.float32), jnp.asarray(touch, jnp.float32),
-                         jnp.ones(T, bool), jnp.ones(T, bool))
+    obs = F.Observations(
+        jnp.asarray(vision, jnp.float32),
+        jnp.asarray(touch, jnp.float32),
+        jnp.ones(T, bool),
+        jnp.ones(T, bool),
+    )
     return obs, poses
 
 
@@ -61,9 +65,13 @@ def test_ukf_equals_kalman_filter_on_linear_gaussian_model():
     z = rng.normal(size=D)
     mask = np.ones(D)
     mask[::3] = 0.0  # masked entries must drop out exactly
-    mu, cov = F.ukf_update(jnp.asarray(m, jnp.float32), jnp.asarray(P, jnp.float32),
-                           lambda x: jnp.asarray(H, jnp.float32) @ x + jnp.asarray(b, jnp.float32),
-                           jnp.asarray(z, jnp.float32), jnp.asarray(mask / r, jnp.float32))
+    mu, cov = F.ukf_update(
+        jnp.asarray(m, jnp.float32),
+        jnp.asarray(P, jnp.float32),
+        lambda x: jnp.asarray(H, jnp.float32) @ x + jnp.asarray(b, jnp.float32),
+        jnp.asarray(z, jnp.float32),
+        jnp.asarray(mask / r, jnp.float32),
+    )
     keep = mask > 0
     Hk, rk, zk, bk = H[keep], r[keep], z[keep], b[keep]
     S = Hk @ P @ Hk.T + np.diag(rk)
@@ -84,8 +92,15 @@ def test_mass_update_matches_conjugate_posterior(setup):
     runs = []
     for s in range(40):
         obs, _ = _simulate(np.random.default_rng(100 + s), mass, np.zeros(3), H, 0.05, st)
-        res = run_jit(prior, obs, {"H": jnp.asarray(H, jnp.float32)}, params,
-                      key=jax.random.PRNGKey(s), process_fn=process, observe_fn=observe)
+        res = run_jit(
+            prior,
+            obs,
+            {"H": jnp.asarray(H, jnp.float32)},
+            params,
+            key=jax.random.PRNGKey(s),
+            process_fn=process,
+            observe_fn=observe,
+        )
         prec = 1 / v0 + T * g2 / st**2
         touch = np.asarray(obs.touch)
         ybar = np.sum(GAIN * touch[:, 0] - 0.5 * GAIN * touch[:, 1]) / st**2
@@ -94,9 +109,17 @@ def test_mass_update_matches_conjugate_posterior(setup):
     r = np.array(runs)
     # the mean follows the exact posterior mean closely, seed by seed
     sd = np.sqrt(r[0, 3])
-    print("median |mean err| / sd", np.median(np.abs(r[:, 0] - r[:, 2])) / sd,
-          "bias / sd", np.mean(r[:, 0] - r[:, 2]) / sd, "var ratio", np.median(r[:, 1] / r[:, 3]),
-          np.mean(r[:, 1] / r[:, 3]), "NEES", np.mean((r[:, 0] - mass) ** 2 / r[:, 1]))
+    print(
+        "median |mean err| / sd",
+        np.median(np.abs(r[:, 0] - r[:, 2])) / sd,
+        "bias / sd",
+        np.mean(r[:, 0] - r[:, 2]) / sd,
+        "var ratio",
+        np.median(r[:, 1] / r[:, 3]),
+        np.mean(r[:, 1] / r[:, 3]),
+        "NEES",
+        np.mean((r[:, 0] - mass) ** 2 / r[:, 1]),
+    )
     assert np.median(np.abs(r[:, 0] - r[:, 2])) < 0.2 * sd  # Monte-Carlo error of C = 100
     assert abs(np.mean(r[:, 0] - r[:, 2])) < 0.1 * sd  # no bias
     # variance: unbiased moments + moment-matched draws keep it at the exact posterior's
@@ -116,11 +139,19 @@ def test_pose_tracks_and_batch_equals_single_runs(setup):
     keys = jax.random.split(jax.random.PRNGKey(7), 3)
     stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)
     mp = {"H": jnp.stack([Hj] * 3)}
-    batch = F.run_batch(stack(priors), stack(obss), mp, params, keys=keys,
-                        process_fn=process, observe_fn=observe)
+    batch = F.run_batch(
+        stack(priors), stack(obss), mp, params, keys=keys, process_fn=process, observe_fn=observe
+    )
     for i in range(3):
-        single = run_jit(priors[i], obss[i], {"H": Hj}, params, key=keys[i],
-                         process_fn=process, observe_fn=observe)
+        single = run_jit(
+            priors[i],
+            obss[i],
+            {"H": Hj},
+            params,
+            key=keys[i],
+            process_fn=process,
+            observe_fn=observe,
+        )
         np.testing.assert_allclose(batch.means[i], single.means, rtol=1e-4, atol=1e-5)
         np.testing.assert_allclose(batch.covs[i], single.covs, rtol=1e-3, atol=1e-8)
         np.testing.assert_allclose(single.means[-1, :3], truth[i], atol=2e-3)
@@ -137,8 +168,15 @@ def test_masked_frames_give_finite_belief_and_prediction_only_steps(setup):
     packed = F.make_observations(images, forces)
     assert not bool(packed.vision_valid[5]) and not bool(packed.touch_valid[6])
     prior = F.make_prior(np.zeros(3), 0.5, 0.0625)
-    res = run_jit(prior, packed, {"H": jnp.asarray(H, jnp.float32)}, params,
-                  key=jax.random.PRNGKey(0), process_fn=process, observe_fn=observe)
+    res = run_jit(
+        prior,
+        packed,
+        {"H": jnp.asarray(H, jnp.float32)},
+        params,
+        key=jax.random.PRNGKey(0),
+        process_fn=process,
+        observe_fn=observe,
+    )
     assert np.all(np.isfinite(np.asarray(res.means))) and np.all(np.isfinite(np.asarray(res.covs)))
     # with touch masked, the mass variance must not shrink (steps 6..8 predict only)
     v = np.asarray(res.covs[:, 3, 3])
@@ -150,8 +188,16 @@ def test_literal_options_run_and_stay_psd(setup):
     obs, _ = _simulate(np.random.default_rng(4), 0.3, np.zeros(3), H, 0.05, 0.4)
     prior = F.make_prior(np.zeros(3), 0.5, 0.0625)
     opts = F.FilterOptions(mass_weights="joint", mass_variance="literal", cross_cov="literal")
-    res = run_jit(prior, obs, {"H": jnp.asarray(H, jnp.float32)}, params,
-                  key=jax.random.PRNGKey(0), process_fn=process, observe_fn=observe, options=opts)
+    res = run_jit(
+        prior,
+        obs,
+        {"H": jnp.asarray(H, jnp.float32)},
+        params,
+        key=jax.random.PRNGKey(0),
+        process_fn=process,
+        observe_fn=observe,
+        options=opts,
+    )
     ev = np.linalg.eigvalsh(np.asarray(res.covs, np.float64))
     assert np.all(ev > -1e-9)
     # the literal h^2 V rule shrinks the mass variance about 100-fold per step (A17)

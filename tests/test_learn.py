@@ -33,7 +33,9 @@ def test_gradients_match_finite_differences(data):
         np.testing.assert_allclose(getattr(g, name), fd, rtol=0.05, atol=1e-4)
     for j in range(3):
         q = t0.log_q
-        fd = (f(t0._replace(log_q=q.at[j].add(eps))) - f(t0._replace(log_q=q.at[j].add(-eps)))) / (2 * eps)
+        fd = (f(t0._replace(log_q=q.at[j].add(eps))) - f(t0._replace(log_q=q.at[j].add(-eps)))) / (
+            2 * eps
+        )
         np.testing.assert_allclose(g.log_q[j], fd, rtol=0.1, atol=2e-4)
     assert abs(float(g.log_sigma_touch)) > 1e-3  # the touch noise matters for the mass
     assert all(np.all(np.isfinite(np.asarray(a))) for a in jax.tree.leaves(g))
@@ -42,8 +44,17 @@ def test_gradients_match_finite_differences(data):
 def test_adam_steps_reduce_the_loss(data):
     t0 = L.to_tunables(F.default_params(sigma_touch=3.0))
     prior, obs, model, gt, keys = data
-    t, losses = L.fit(t0, prior, obs, model, gt, key=jax.random.PRNGKey(1), steps=4,
-                      learning_rate=0.2, options=OPTS)
+    t, losses = L.fit(
+        t0,
+        prior,
+        obs,
+        model,
+        gt,
+        key=jax.random.PRNGKey(1),
+        steps=4,
+        learning_rate=0.2,
+        options=OPTS,
+    )
     assert float(jnp.exp(t.log_sigma_touch)) < 3.0
     before = L.loss_fn(t0, *data, options=OPTS)
     after = L.loss_fn(t, *data, options=OPTS)

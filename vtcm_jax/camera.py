@@ -55,9 +55,13 @@ def crop_intrinsics(K, u0, v0, w, h, size: int = 64) -> np.ndarray:
     K = np.asarray(K, dtype=np.float64)
     sx, sy = size / w, size / h
     return np.array(
-        [[K[0, 0] * sx, K[0, 1] * sx, (K[0, 2] - u0) * sx],
-         [0.0, K[1, 1] * sy, (K[1, 2] - v0) * sy],
-         [0.0, 0.0, 1.0]], dtype=np.float32)
+        [
+            [K[0, 0] * sx, K[0, 1] * sx, (K[0, 2] - u0) * sx],
+            [0.0, K[1, 1] * sy, (K[1, 2] - v0) * sy],
+            [0.0, 0.0, 1.0],
+        ],
+        dtype=np.float32,
+    )
 
 
 def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
@@ -133,16 +137,26 @@ def observation_camera(target=(0.0, 0.0), *, size: int = 64) -> Camera:
     return make_camera(K, R, tc, height=size, width=size, z_near=0.35, z_far=0.85)
 
 
-def initial_view_cameras(target=(0.0, 0.0), *, height: int = 120, width: int = 160,
-                         distance: float = 0.45, elevation_deg: float = 50.0) -> list[Camera]:
+def initial_view_cameras(
+    target=(0.0, 0.0),
+    *,
+    height: int = 120,
+    width: int = 160,
+    distance: float = 0.45,
+    elevation_deg: float = 50.0,
+) -> list[Camera]:
     """Three fixed views from above, 120 degrees apart, for the initial point cloud (paper II-B)."""
     cams = []
     el = np.deg2rad(elevation_deg)
     K = intrinsics(0.9 * width, 0.9 * width, width / 2, height / 2)  # about 58 deg horizontal FOV
     for az in np.deg2rad([-90.0, 30.0, 150.0]):
-        eye = np.array([target[0] + distance * np.cos(el) * np.cos(az),
-                        target[1] + distance * np.cos(el) * np.sin(az),
-                        distance * np.sin(el)])
+        eye = np.array(
+            [
+                target[0] + distance * np.cos(el) * np.cos(az),
+                target[1] + distance * np.cos(el) * np.sin(az),
+                distance * np.sin(el),
+            ]
+        )
         R, tc = look_at(eye, (target[0], target[1], 0.03))
         cams.append(make_camera(K, R, tc, height=height, width=width, z_near=0.05, z_far=2.0))
     return cams

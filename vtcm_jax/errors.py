@@ -24,7 +24,9 @@ def as_finite_array(x, name: str, *, shape: tuple | None = None, dtype=np.float6
     except (TypeError, ValueError) as e:
         raise InputError(f"{name}: not a numeric array ({e})") from None
     if shape is not None:
-        if a.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, a.shape)):
+        if a.ndim != len(shape) or any(
+            s is not None and s != d for s, d in zip(shape, a.shape, strict=True)
+        ):
             want = "x".join("N" if s is None else str(s) for s in shape) or "scalar"
             raise InputError(f"{name}: expected shape {want}, got {a.shape}")
     if not np.all(np.isfinite(a)):

@@ -18,6 +18,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from vtcm_jax import filter as F
 from vtcm_jax import push as push_model
@@ -40,39 +41,91 @@ class InteractionModel(NamedTuple):
 
 
 def process(model: InteractionModel, pose, mass, k):
-    """Process model for one sigma point: quasi-static push step ``k`` (mass does not matter, A13)."""
+    """Process model for one sigma point: quasi-static push step ``k`` (mass unused, A13)."""
     return push_model.step(model.push, pose, mass, model.pusher[k], model.pusher_vel, model.dt).pose
+
+
+def model_from_log(
+    inter, beta, pose0, cloud, cloud_mask, *, pusher_radius: float
+) -> InteractionModel:
+    """Filter inputs for one logged push (:class:`vtcm_jax.logs.Interaction`), given the fitted
+    superquadric ``beta [5]`` and pose ``pose0 [3]`` and the padded cloud PC_0 ``[N, 3]`` + mask.
+
+    The contact path is the logged pusher centre advanced by ``pusher_radius`` (m) along the push
+    direction: the front of the finger pad is the model's point pusher.
+    """
+    d = np.asarray(inter.direction, np.float32)
+    d = d / max(float(np.linalg.norm(d)), 1e-12)
+    path = np.asarray(inter.pusher, np.float32)[:, :2] + pusher_radius * d
+    pp = push_model.make_params(beta, mu=inter.friction, mu_r=inter.mu_r)
+    return InteractionModel(
+        pp,
+        jnp.asarray(path),
+        jnp.asarray(d * inter.speed),
+        jnp.float32(inter.dt),
+        jnp.asarray(cloud),
+        jnp.asarray(cloud_mask),
+        jnp.asarray(pose0, jnp.float32),
+        inter.cameras["observation"].to_camera(),
+    )
 
 
 def observe(model: InteractionModel, pose, mass, k):
     """Observation model for one sigma point after step ``k``: ``(image [H W], force [2])``."""
-    img = render_model.render_hard(model.camera, model.cloud, model.pose0, pose,
-                                   mask=model.cloud_mask)
-    force = push_model.step(model.push, pose, mass, model.pusher[k + 1], model.pusher_vel,
-                            model.dt).force
+    img = render_model.render_hard(
+        model.camera, model.cloud, model.pose0, pose, mask=model.cloud_mask
+    )
+    force = push_model.step(
+        model.push, pose, mass, model.pusher[k + 1], model.pusher_vel, model.dt
+    ).force
     return img.reshape(-1), force
 
 
 def observe_soft(model: InteractionModel, pose, mass, k):
     """As :func:`observe` with the differentiable soft splatting renderer (``model.soft``), so
     that the filter's output is differentiable in its noise and renderer parameters."""
-    img = render_model.render_soft(model.camera, model.cloud, model.pose0, pose, model.soft,
-                                   mask=model.cloud_mask, radius=1)
-    force = push_model.step(model.push, pose, mass, model.pusher[k + 1], model.pusher_vel,
-                            model.dt).force
+    img = render_model.render_soft(
+        model.camera, model.cloud, model.pose0, pose, model.soft, mask=model.cloud_mask, radius=1
+    )
+    force = push_model.step(
+        model.push, pose, mass, model.pusher[k + 1], model.pusher_vel, model.dt
+    ).force
     return img.reshape(-1), force
 
 
-def estimate(prior: F.Belief, obs: F.Observations, model: InteractionModel,
-             params: F.FilterParams, *, key, options: F.FilterOptions = F.FilterOptions()):
+def estimate(
+    prior: F.Belief,
+    obs: F.Observations,
+    model: InteractionModel,
+    params: F.FilterParams,
+    *,
+    key,
+    options: F.FilterOptions = F.FilterOptions(),
+):
     """Filter one interaction (jittable); see :func:`vtcm_jax.filter.run`."""
-    return F.run(prior, obs, model, params, key=key, process_fn=process, observe_fn=observe,
-                 options=options)
+    return F.run(
+        prior, obs, model, params, key=key, process_fn=process, observe_fn=observe, options=options
+    )
 
 
-def estimate_batch(prior: F.Belief, obs: F.Observations, model: InteractionModel,
-                   params: F.FilterParams, *, keys, options: F.FilterOptions = F.FilterOptions()):
+def estimate_batch(
+    prior: F.Belief,
+    obs: F.Observations,
+    model: InteractionModel,
+    params: F.FilterParams,
+    *,
+    keys,
+    options: F.FilterOptions = F.FilterOptions(),
+):
     """Filter a batch of interactions (leading axis of every argument but ``params``) in one
     jitted call. A second call with new values of the same shapes does not recompile."""
-    return F.run_batch(prior, obs, model, params, keys=keys, process_fn=process,
-                       observe_fn=observe, options=options)
+    return F.run_batch(
+        prior,
+        obs,
+        model,
+        params,
+        keys=keys,
+        process_fn=process,
+        observe_fn=observe,
+        options=options,
+    )

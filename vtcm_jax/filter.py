@@ -40,8 +40,9 @@ Missing frames are masked: ``Observations.vision_valid`` / ``touch_valid`` switc
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from functools import partial
-from typing import Any, Callable, NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -93,7 +94,7 @@ def default_params(**overrides) -> FilterParams:
 
 
 class FilterOptions(NamedTuple):
-    """Static choices (hashable). Defaults are METHOD.md's; the paper's literal forms are options."""
+    """Static choices (hashable): METHOD.md's defaults; the paper's literal forms as options."""
 
     n_sigma: int = 100  # C, Monte-Carlo sigma points
     mass_weights: str = "tactile"  # "tactile" (default) | "joint" (paper: vision + touch)
@@ -290,8 +291,14 @@ def run(
     """Filter one interaction of ``T`` steps as one ``lax.scan``. Pure and jittable."""
     T = obs.vision.shape[0]
     keys = jax.random.split(key, T)
-    step = partial(filter_step, model_params=model_params, params=params,
-                   process_fn=process_fn, observe_fn=observe_fn, options=options)
+    step = partial(
+        filter_step,
+        model_params=model_params,
+        params=params,
+        process_fn=process_fn,
+        observe_fn=observe_fn,
+        options=options,
+    )
 
     def body(bel, xs):
         k, ob, kk = xs
@@ -305,8 +312,17 @@ def run(
 
 
 @partial(jax.jit, static_argnames=("process_fn", "observe_fn", "options"))
-def run_batch(prior: Belief, obs: Observations, model_params, params: FilterParams, *, keys,
-              process_fn, observe_fn, options: FilterOptions = FilterOptions()) -> FilterResult:
+def run_batch(
+    prior: Belief,
+    obs: Observations,
+    model_params,
+    params: FilterParams,
+    *,
+    keys,
+    process_fn,
+    observe_fn,
+    options: FilterOptions = FilterOptions(),
+) -> FilterResult:
     """Filter a batch of interactions in one jitted call: ``vmap`` of :func:`run` over the leading
     axis of ``prior``, ``obs``, ``model_params`` and ``keys``; ``params`` is shared."""
     f = partial(run, process_fn=process_fn, observe_fn=observe_fn, options=options)
@@ -345,12 +361,16 @@ def make_observations(images, forces, *, image_size: int | None = None) -> Obser
     if images.ndim != 3:
         raise InputError(f"images: expected shape [T, H, W], got {images.shape}")
     if image_size is not None and images.shape[1:] != (image_size, image_size):
-        raise InputError(f"images: expected {image_size}x{image_size} frames, got "
-                         f"{images.shape[1]}x{images.shape[2]}")
+        raise InputError(
+            f"images: expected {image_size}x{image_size} frames, got "
+            f"{images.shape[1]}x{images.shape[2]}"
+        )
     if forces.ndim != 2 or forces.shape[1] != 2:
         raise InputError(f"forces: expected shape [T, 2], got {forces.shape}")
     if forces.shape[0] != images.shape[0]:
-        raise InputError(f"images and forces differ in length: {images.shape[0]} vs {forces.shape[0]}")
+        raise InputError(
+            f"images and forces differ in length: {images.shape[0]} vs {forces.shape[0]}"
+        )
     if images.shape[0] == 0:
         raise InputError("observations: no time steps")
     if np.isinf(images).any() or np.isinf(forces).any():
@@ -361,5 +381,6 @@ def make_observations(images, forces, *, image_size: int | None = None) -> Obser
         raise InputError("forces: no valid tactile reading (all NaN); mass is unobservable")
     vision = np.where(v_ok[:, None], np.nan_to_num(images.reshape(len(images), -1)), 0.0)
     touch = np.where(t_ok[:, None], np.nan_to_num(forces), 0.0)
-    return Observations(jnp.asarray(vision), jnp.asarray(touch), jnp.asarray(v_ok),
-                        jnp.asarray(t_ok))
+    return Observations(
+        jnp.asarray(vision), jnp.asarray(touch), jnp.asarray(v_ok), jnp.asarray(t_ok)
+    )

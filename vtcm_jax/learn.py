@@ -39,15 +39,23 @@ class Tunables(NamedTuple):
 
 
 def to_tunables(params: F.FilterParams, sigma_px=0.7) -> Tunables:
-    return Tunables(jnp.log(params.sigma_vision), jnp.log(params.sigma_touch),
-                    jnp.log(params.q_diag), jnp.log(params.delta / (1 - params.delta)),
-                    jnp.log(jnp.float32(sigma_px)))
+    return Tunables(
+        jnp.log(params.sigma_vision),
+        jnp.log(params.sigma_touch),
+        jnp.log(params.q_diag),
+        jnp.log(params.delta / (1 - params.delta)),
+        jnp.log(jnp.float32(sigma_px)),
+    )
 
 
 def from_tunables(t: Tunables, m_min=0.01) -> tuple[F.FilterParams, render_model.SoftParams]:
-    params = F.FilterParams(q_diag=jnp.exp(t.log_q), sigma_vision=jnp.exp(t.log_sigma_vision),
-                            sigma_touch=jnp.exp(t.log_sigma_touch),
-                            delta=jax.nn.sigmoid(t.logit_delta), m_min=jnp.float32(m_min))
+    params = F.FilterParams(
+        q_diag=jnp.exp(t.log_q),
+        sigma_vision=jnp.exp(t.log_sigma_vision),
+        sigma_touch=jnp.exp(t.log_sigma_touch),
+        delta=jax.nn.sigmoid(t.logit_delta),
+        m_min=jnp.float32(m_min),
+    )
     soft = render_model.soft_params(sigma_px=jnp.exp(t.log_sigma_px))
     return params, soft
 
@@ -58,12 +66,29 @@ def _with_soft(model: InteractionModel, soft) -> InteractionModel:
 
 
 @partial(jax.jit, static_argnames=("options",))
-def loss_fn(t: Tunables, prior: F.Belief, obs: F.Observations, model: InteractionModel, gt_mass,
-            keys, *, nll_weight=0.0, options: F.FilterOptions = F.FilterOptions()):
+def loss_fn(
+    t: Tunables,
+    prior: F.Belief,
+    obs: F.Observations,
+    model: InteractionModel,
+    gt_mass,
+    keys,
+    *,
+    nll_weight=0.0,
+    options: F.FilterOptions = F.FilterOptions(),
+):
     """Scalar training loss over a batch of interactions (see module docstring)."""
     params, soft = from_tunables(t)
-    res = F.run_batch(prior, obs, _with_soft(model, soft), params, keys=keys,
-                      process_fn=process, observe_fn=observe_soft, options=options)
+    res = F.run_batch(
+        prior,
+        obs,
+        _with_soft(model, soft),
+        params,
+        keys=keys,
+        process_fn=process,
+        observe_fn=observe_soft,
+        options=options,
+    )
     m = res.means[:, 1:, 3]
     rel = (m - gt_mass[:, None]) / gt_mass[:, None]
     P = res.covs[:, -1, 3, 3]
@@ -75,20 +100,40 @@ def loss_fn(t: Tunables, prior: F.Belief, obs: F.Observations, model: Interactio
 loss_and_grad = jax.jit(jax.value_and_grad(loss_fn), static_argnames=("options",))
 
 
-def final_errors(t: Tunables, prior, obs, model, gt_mass, keys,
-                 options: F.FilterOptions = F.FilterOptions()):
+def final_errors(
+    t: Tunables, prior, obs, model, gt_mass, keys, options: F.FilterOptions = F.FilterOptions()
+):
     """Per-interaction final relative mass error and time-averaged squared relative error."""
     params, soft = from_tunables(t)
-    res = F.run_batch(prior, obs, _with_soft(model, soft), params, keys=keys,
-                      process_fn=process, observe_fn=observe_soft, options=options)
+    res = F.run_batch(
+        prior,
+        obs,
+        _with_soft(model, soft),
+        params,
+        keys=keys,
+        process_fn=process,
+        observe_fn=observe_soft,
+        options=options,
+    )
     m = res.means[:, :, 3]
     rel = (m - gt_mass[:, None]) / gt_mass[:, None]
     return jnp.abs(rel[:, -1]), jnp.mean(rel[:, 1:] ** 2, axis=1)
 
 
-def fit(t0: Tunables, prior, obs, model, gt_mass, *, key, steps: int = 30,
-        learning_rate: float = 0.05, nll_weight: float = 0.0,
-        options: F.FilterOptions = F.FilterOptions(), callback=None):
+def fit(
+    t0: Tunables,
+    prior,
+    obs,
+    model,
+    gt_mass,
+    *,
+    key,
+    steps: int = 30,
+    learning_rate: float = 0.05,
+    nll_weight: float = 0.0,
+    options: F.FilterOptions = F.FilterOptions(),
+    callback=None,
+):
     """Minimise :func:`loss_fn` with Adam from ``t0``. A fresh key per step keeps the learned
     values from fitting one Monte-Carlo draw. Returns ``(tunables, losses)``."""
     opt = optax.adam(learning_rate)
@@ -96,8 +141,16 @@ def fit(t0: Tunables, prior, obs, model, gt_mass, *, key, steps: int = 30,
     n = gt_mass.shape[0]
     t, losses = t0, []
     for i, k in enumerate(jax.random.split(key, steps)):  # optimiser steps, not hot code
-        value, g = loss_and_grad(t, prior, obs, model, gt_mass, jax.random.split(k, n),
-                           nll_weight=nll_weight, options=options)
+        value, g = loss_and_grad(
+            t,
+            prior,
+            obs,
+            model,
+            gt_mass,
+            jax.random.split(k, n),
+            nll_weight=nll_weight,
+            options=options,
+        )
         g = jax.tree.map(lambda a: jnp.where(jnp.isfinite(a), a, 0.0), g)
         upd, state = opt.update(g, state, t)
         t = optax.apply_updates(t, upd)

@@ -17,8 +17,8 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
-from typing import Callable, Iterable
 
 import jax
 import jax.numpy as jnp
@@ -26,9 +26,8 @@ import numpy as np
 
 from vtcm_jax import cmgp
 from vtcm_jax import filter as F
-from vtcm_jax import push as push_model
 from vtcm_jax.errors import InputError
-from vtcm_jax.estimator import InteractionModel, estimate_batch
+from vtcm_jax.estimator import estimate_batch, model_from_log
 
 CLOUD_POINTS = 2048  # PC_0 capacity for the renderer (subsampled / padded with a mask)
 FLAT = (cmgp.PRIOR_MEAN, cmgp.PRIOR_VAR)
@@ -65,7 +64,11 @@ def load_prior(spec: str, *, default_gp: str) -> Prior:
         return Prior("flat")
     path = default_gp if spec == "cm" else spec
     if not os.path.exists(path):
-        hint = " (run `vtcm demo` first, which writes it, or pass --prior FILE)" if spec == "cm" else ""
+        hint = (
+            " (run `vtcm demo` first, which writes it, or pass --prior FILE)"
+            if spec == "cm"
+            else ""
+        )
         raise InputError(f"--prior: {path}: no such file{hint}")
     try:
         with open(path) as f:
@@ -78,7 +81,9 @@ def load_prior(spec: str, *, default_gp: str) -> Prior:
         try:
             mean, std = float(doc["mass_mean"]), float(doc["mass_std"])
         except (KeyError, TypeError, ValueError):
-            raise InputError(f"--prior: {path}: needs numeric mass_mean and mass_std (kg)") from None
+            raise InputError(
+                f"--prior: {path}: needs numeric mass_mean and mass_std (kg)"
+            ) from None
         if not (np.isfinite(mean) and np.isfinite(std) and mean > 0 and std > 0):
             raise InputError(f"--prior: {path}: mass_mean and mass_std must be > 0")
         return Prior("fixed", mean, std**2)
@@ -115,8 +120,15 @@ def _cloud(points: np.ndarray, n: int, rng) -> tuple[np.ndarray, np.ndarray]:
     return out, np.arange(n) < len(pts)
 
 
-def build_inputs(inters: list, fits, prior: Prior, *, n_points: int = CLOUD_POINTS, seed: int = 0,
-                 pusher_radius: float | None = None):
+def build_inputs(
+    inters: list,
+    fits,
+    prior: Prior,
+    *,
+    n_points: int = CLOUD_POINTS,
+    seed: int = 0,
+    pusher_radius: float | None = None,
+):
     """Filter inputs ``(priors, observations, models, betas)`` for logged interactions, batched.
 
     ``fits`` is the batched :class:`vtcm_jax.shape.SuperquadricFit` of their clouds. The contact
@@ -134,25 +146,26 @@ def build_inputs(inters: list, fits, prior: Prior, *, n_points: int = CLOUD_POIN
     models, obss, priors = [], [], []
     for i, it in enumerate(inters):  # host-side packing of each log's arrays
         pose0 = np.array([trans[i, 0], trans[i, 1], yaw[i]], np.float32)
-        d = np.asarray(it.direction, np.float32)
-        d = d / max(np.linalg.norm(d), 1e-12)
-        path = np.asarray(it.pusher, np.float32)[:, :2] + r * d
         cloud, cmask = _cloud(it.cloud, n_points, rng)
-        pp = push_model.make_params(betas[i], mu=it.friction, mu_r=it.mu_r)
-        models.append(InteractionModel(pp, jnp.asarray(path), jnp.asarray(d * it.speed),
-                                       jnp.float32(it.dt), jnp.asarray(cloud), jnp.asarray(cmask),
-                                       jnp.asarray(pose0), it.cameras["observation"].to_camera()))
+        models.append(model_from_log(it, betas[i], pose0, cloud, cmask, pusher_radius=r))
         obss.append(F.make_observations(it.images, it.forces))
         priors.append(F.make_prior(pose0, mean[i], var[i]))
     stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)
     return stack(priors), stack(obss), stack(models), betas
 
 
-def reestimate(paths: Iterable[str], *, prior: Prior, out: str | None = None, chunk: int = 32,
-               seed: int = 0, params: F.FilterParams | None = None,
-               options: F.FilterOptions = F.FilterOptions(),
-               progress: Callable[[int], None] | None = None,
-               on_error: Callable[[str, str], None] | None = None) -> dict:
+def reestimate(
+    paths: Iterable[str],
+    *,
+    prior: Prior,
+    out: str | None = None,
+    chunk: int = 32,
+    seed: int = 0,
+    params: F.FilterParams | None = None,
+    options: F.FilterOptions = F.FilterOptions(),
+    progress: Callable[[int], None] | None = None,
+    on_error: Callable[[str, str], None] | None = None,
+) -> dict:
     """Re-estimate every log in ``paths``; results keyed by id (the file name without .h5).
 
     Resumable: ids already in ``out`` are skipped; ``out`` is rewritten atomically after every
@@ -161,7 +174,6 @@ def reestimate(paths: Iterable[str], *, prior: Prior, out: str | None = None, ch
     """
     from vtcm_jax.logs import read_interaction
     from vtcm_jax.pointcloud import validate_cloud
-    from vtcm_jax.shape import fit_superquadrics
 
     params = F.default_params() if params is None else params
     doc = {"results": {}, "errors": {}}
@@ -171,7 +183,9 @@ def reestimate(paths: Iterable[str], *, prior: Prior, out: str | None = None, ch
                 doc = json.load(f)
             doc.setdefault("results", {}), doc.setdefault("errors", {})
         except (OSError, json.JSONDecodeError):
-            raise InputError(f"--out: {out} exists but is not a results file; move it away") from None
+            raise InputError(
+                f"--out: {out} exists but is not a results file; move it away"
+            ) from None
     todo = []
     for p in paths:
         rid = os.path.splitext(os.path.basename(p))[0]
@@ -186,7 +200,7 @@ def reestimate(paths: Iterable[str], *, prior: Prior, out: str | None = None, ch
     key = jax.random.PRNGKey(seed)
     for c0 in range(0, len(todo), chunk):
         batch = []
-        for rid, p in todo[c0:c0 + chunk]:
+        for rid, p in todo[c0 : c0 + chunk]:
             try:
                 it = read_interaction(p)
                 validate_cloud(it.cloud, name=f"{p}: initial cloud")
@@ -220,24 +234,38 @@ def _run_group(items, prior, params, options, chunk, key, doc, seed):
     from vtcm_jax.shape import fit_superquadrics
 
     inters = [it for _, _, it in items]
-    pts, mask = pad_clouds([it.cloud for it in inters] + [inters[-1].cloud] * (chunk - len(inters)),
-                           capacity=4096 if max(len(it.cloud) for it in inters) <= 4096 else None)
+    pts, mask = pad_clouds(
+        [it.cloud for it in inters] + [inters[-1].cloud] * (chunk - len(inters)),
+        capacity=4096 if max(len(it.cloud) for it in inters) <= 4096 else None,
+    )
     fits = jax.tree.map(lambda a: a[: len(inters)], fit_superquadrics(pts, mask))
     pri, obs, models, betas = build_inputs(inters, fits, prior, seed=seed)
     n = len(inters)
-    res = estimate_batch(_pad_to(pri, chunk), _pad_to(obs, chunk), _pad_to(models, chunk), params,
-                         keys=jax.random.split(key, chunk), options=options)
+    res = estimate_batch(
+        _pad_to(pri, chunk),
+        _pad_to(obs, chunk),
+        _pad_to(models, chunk),
+        params,
+        keys=jax.random.split(key, chunk),
+        options=options,
+    )
     means = np.asarray(res.means[:n, :, 3])
     var = np.asarray(res.covs[:n, :, 3, 3])
     for i, (rid, p, it) in enumerate(items):
         if not (np.all(np.isfinite(means[i])) and np.all(np.isfinite(var[i]))):
             doc["errors"][rid] = f"{p}: the filter diverged (non-finite belief)"
             continue
-        rec = {"id": rid, "file": p, "mass_mean": float(means[i, -1]),
-               "mass_std": float(np.sqrt(var[i, -1])), "mass_trajectory": means[i].tolist(),
-               "mass_std_trajectory": np.sqrt(var[i]).tolist(),
-               "prior_mean": float(means[i, 0]), "prior_std": float(np.sqrt(var[i, 0])),
-               "shape": [float(v) for v in betas[i]]}
+        rec = {
+            "id": rid,
+            "file": p,
+            "mass_mean": float(means[i, -1]),
+            "mass_std": float(np.sqrt(var[i, -1])),
+            "mass_trajectory": means[i].tolist(),
+            "mass_std_trajectory": np.sqrt(var[i]).tolist(),
+            "prior_mean": float(means[i, 0]),
+            "prior_std": float(np.sqrt(var[i, 0])),
+            "shape": [float(v) for v in betas[i]],
+        }
         if np.isfinite(it.mass) and it.mass > 0:
             rec["gt_mass"] = float(it.mass)
         doc["results"][rid] = rec

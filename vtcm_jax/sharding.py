@@ -29,9 +29,11 @@ def initialize_distributed() -> bool:
     """
     coord = os.environ.get("VTCM_COORDINATOR")
     if coord:
-        jax.distributed.initialize(coordinator_address=coord,
-                                   num_processes=int(os.environ["VTCM_NUM_PROCESSES"]),
-                                   process_id=int(os.environ["VTCM_PROCESS_ID"]))
+        jax.distributed.initialize(
+            coordinator_address=coord,
+            num_processes=int(os.environ["VTCM_NUM_PROCESSES"]),
+            process_id=int(os.environ["VTCM_PROCESS_ID"]),
+        )
         return True
     if os.environ.get("VTCM_DISTRIBUTED") == "1":
         jax.distributed.initialize()

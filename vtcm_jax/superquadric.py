@@ -136,8 +136,14 @@ def volume(beta):
     """Volume, m^3: ``2 ax ay az e1 e2 B(e1/2 + 1, e1) B(e2/2, e2/2)`` (Jaklic et al. 2000)."""
     e1, e2 = clamp_eps(beta[0]), clamp_eps(beta[1])
     return (
-        2.0 * beta[2] * beta[3] * beta[4] * e1 * e2
-        * _beta_fn(e1 / 2 + 1.0, e1) * _beta_fn(e2 / 2, e2 / 2)
+        2.0
+        * beta[2]
+        * beta[3]
+        * beta[4]
+        * e1
+        * e2
+        * _beta_fn(e1 / 2 + 1.0, e1)
+        * _beta_fn(e2 / 2, e2 / 2)
     )
 
 
@@ -163,7 +169,7 @@ def surface_area(beta, n_eta: int = 129, n_omega: int = 256):
 
 def area_ems(beta):
     """Surface-area approximation used by EMS (Liu et al. 2022): bilinear in (eps1/2, eps2/2)
-    between the box, rhombic prism, double pyramid and octahedron closed forms (METHOD.md Sec. 2)."""
+    between the box, rhombic prism, double pyramid and octahedron closed forms (METHOD.md 2)."""
     e1, e2 = clamp_eps(beta[0]), clamp_eps(beta[1])
     ax, ay, az = beta[2], beta[3], beta[4]
     box = 8.0 * (ax * ay + ay * az + ax * az)
@@ -264,8 +270,12 @@ def sample_surface(beta, n_eta: int = 32, n_omega_max: int = 64):
     # meridian profile (r, z) with r scale (ax + ay)/2; equal arc length in eta
     eta_d = jnp.linspace(-jnp.pi / 2, jnp.pi / 2, dense)
     rm = 0.5 * (beta[2] + beta[3])
-    prof = jnp.stack([rm * signed_pow(jnp.cos(eta_d), e1), beta[4] * signed_pow(jnp.sin(eta_d), e1)], -1)
-    s = jnp.concatenate([jnp.zeros(1), jnp.cumsum(jnp.linalg.norm(jnp.diff(prof, axis=0), axis=-1))])
+    prof = jnp.stack(
+        [rm * signed_pow(jnp.cos(eta_d), e1), beta[4] * signed_pow(jnp.sin(eta_d), e1)], -1
+    )
+    s = jnp.concatenate(
+        [jnp.zeros(1), jnp.cumsum(jnp.linalg.norm(jnp.diff(prof, axis=0), axis=-1))]
+    )
     # rings at the centres of n_eta equal arc-length bins (poles are single points)
     eta = jnp.interp((jnp.arange(n_eta) + 0.5) * s[-1] / n_eta, s, eta_d)
     spacing = s[-1] / n_eta
@@ -277,7 +287,9 @@ def sample_surface(beta, n_eta: int = 32, n_omega_max: int = 64):
     def ring(kk, cnt):
         omega_d = jnp.linspace(-jnp.pi, jnp.pi, dense + 1)
         pts = jax.vmap(lambda w: surface_point(0.0, w, beta)[:2])(omega_d) * kk
-        sr = jnp.concatenate([jnp.zeros(1), jnp.cumsum(jnp.linalg.norm(jnp.diff(pts, axis=0), axis=-1))])
+        sr = jnp.concatenate(
+            [jnp.zeros(1), jnp.cumsum(jnp.linalg.norm(jnp.diff(pts, axis=0), axis=-1))]
+        )
         j = jnp.arange(n_omega_max)
         w = jnp.interp(j * sr[-1] / cnt, sr, omega_d)
         return w, j < cnt
@@ -313,8 +325,12 @@ def to_mesh(beta, rotation=None, translation=None, *, n_eta: int = 48, n_omega: 
     eta = np.linspace(-np.pi / 2, np.pi / 2, n_eta)[1:-1]
     omega = np.linspace(-np.pi, np.pi, n_omega, endpoint=False)
     ee, ww = np.meshgrid(eta, omega, indexing="ij")
-    body = np.asarray(jax.vmap(jax.vmap(surface_point, (0, 0, None)), (0, 0, None))(
-        jnp.asarray(ee), jnp.asarray(ww), jnp.asarray(beta)), dtype=np.float64).reshape(-1, 3)
+    body = np.asarray(
+        jax.vmap(jax.vmap(surface_point, (0, 0, None)), (0, 0, None))(
+            jnp.asarray(ee), jnp.asarray(ww), jnp.asarray(beta)
+        ),
+        dtype=np.float64,
+    ).reshape(-1, 3)
     bottom, top = np.array([[0, 0, -beta[4]]]), np.array([[0, 0, beta[4]]])
     verts = np.concatenate([body, bottom, top])
     nr, nw = ee.shape

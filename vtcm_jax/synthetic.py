@@ -41,9 +41,20 @@ def random_cloud(key, beta, pose, n_points: int):
 
 
 @partial(jax.jit, static_argnames=("n", "steps", "n_points"))
-def make_interactions(key, n: int, *, steps: int = 50, n_points: int = 2048, dt=0.1,
-                      speed=0.025, sigma_image=0.02, sigma_force=0.5, mu=0.3, mu_r=0.5,
-                      mass_range=(0.07, 1.0)):
+def make_interactions(
+    key,
+    n: int,
+    *,
+    steps: int = 50,
+    n_points: int = 2048,
+    dt=0.1,
+    speed=0.025,
+    sigma_image=0.02,
+    sigma_force=0.5,
+    mu=0.3,
+    mu_r=0.5,
+    mass_range=(0.07, 1.0),
+):
     """``n`` analytic interactions. Returns ``(InteractionModel, Observations, Truth)`` batched.
 
     Noise: images ``N(0, sigma_image^2)`` on every pixel, forces ``N(0, sigma_force^2)`` N per
@@ -72,10 +83,12 @@ def make_interactions(key, n: int, *, steps: int = 50, n_points: int = 2048, dt=
         k1, k2 = jax.random.split(kn2)
         imgs = imgs + sigma_image * jax.random.normal(k1, imgs.shape)
         forces = roll.forces[1:] + sigma_force * jax.random.normal(k2, (steps, 2))
-        model = InteractionModel(pp, path[: steps + 1], vel, jnp.float32(dt), cloud,
-                                 jnp.ones(n_points, bool), pose0, cam)
-        obs = F.Observations(imgs.reshape(steps, -1), forces, jnp.ones(steps, bool),
-                             jnp.ones(steps, bool))
+        model = InteractionModel(
+            pp, path[: steps + 1], vel, jnp.float32(dt), cloud, jnp.ones(n_points, bool), pose0, cam
+        )
+        obs = F.Observations(
+            imgs.reshape(steps, -1), forces, jnp.ones(steps, bool), jnp.ones(steps, bool)
+        )
         return model, obs, Truth(beta, mass, poses)
 
     return jax.vmap(one)(jax.random.split(key, n))
@@ -85,6 +98,7 @@ def priors(pose0, mass_mean, mass_var, *, pose_var=(1e-6, 1e-6, 1e-4)) -> F.Beli
     """Batched initial beliefs from ``pose0 [B, 3]``, ``mass_mean [B]``, ``mass_var [B]``."""
     B = pose0.shape[0]
     mean = jnp.concatenate([pose0, jnp.reshape(mass_mean, (B, 1))], axis=1)
-    d = jnp.concatenate([jnp.broadcast_to(jnp.asarray(pose_var), (B, 3)),
-                         jnp.reshape(mass_var, (B, 1))], axis=1)
+    d = jnp.concatenate(
+        [jnp.broadcast_to(jnp.asarray(pose_var), (B, 3)), jnp.reshape(mass_var, (B, 1))], axis=1
+    )
     return F.Belief(mean.astype(jnp.float32), jax.vmap(jnp.diag)(d).astype(jnp.float32))

@@ -19,25 +19,39 @@ laptop CPU); the default runs the CPU sizes of benchmarks/README.md; --gpu the G
 """
 
 _SETS = {
-    "quick": [["bench_shape.py", "--sizes", "1,8", "--ref-clouds", "2"],
-              ["bench_render.py", "--sizes", "1,10"],
-              ["bench_filter.py", "--sizes", "1,10", "--ref-interactions", "1"],
-              ["bench_cmgp.py", "--quick"], ["bench_push.py"]],
-    "cpu": [["bench_shape.py", "--sizes", "1,64"],
-            ["bench_render.py", "--sizes", "1,100"],
-            ["bench_filter.py", "--sizes", "1,100", "--ref-interactions", "1"],
-            ["bench_cmgp.py"], ["bench_push.py"], ["bench_sim.py", "--sizes", "1,30"]],
-    "gpu": [["bench_shape.py", "--sizes", "1,64,1024"],
-            ["bench_render.py", "--sizes", "1,100,1000"],
-            ["bench_filter.py", "--sizes", "1,100,1000", "--ref-interactions", "1"],
-            ["bench_cmgp.py"], ["bench_push.py"], ["bench_sim.py", "--sizes", "1,30,1000"]],
+    "quick": [
+        ["bench_shape.py", "--sizes", "1,8", "--ref-clouds", "2"],
+        ["bench_render.py", "--sizes", "1,10"],
+        ["bench_filter.py", "--sizes", "1,10", "--ref-interactions", "1"],
+        ["bench_cmgp.py", "--quick"],
+        ["bench_push.py"],
+    ],
+    "cpu": [
+        ["bench_shape.py", "--sizes", "1,64"],
+        ["bench_render.py", "--sizes", "1,100"],
+        ["bench_filter.py", "--sizes", "1,100", "--ref-interactions", "1"],
+        ["bench_cmgp.py"],
+        ["bench_push.py"],
+        ["bench_sim.py", "--sizes", "1,30"],
+    ],
+    "gpu": [
+        ["bench_shape.py", "--sizes", "1,64,1024"],
+        ["bench_render.py", "--sizes", "1,100,1000"],
+        ["bench_filter.py", "--sizes", "1,100,1000", "--ref-interactions", "1"],
+        ["bench_cmgp.py"],
+        ["bench_push.py"],
+        ["bench_sim.py", "--sizes", "1,30,1000"],
+    ],
 }
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("bench", help="run the benchmark set (source checkout)",
-                              description=_HELP,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser(
+        "bench",
+        help="run the benchmark set (source checkout)",
+        description=_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     g = p.add_mutually_exclusive_group()
     g.add_argument("--quick", action="store_true", help="small sizes")
     g.add_argument("--gpu", action="store_true", help="the GPU sizes")
@@ -49,12 +63,16 @@ def run(args) -> int:
     here = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     bdir = os.path.join(here, "benchmarks")
     if not os.path.isfile(os.path.join(bdir, "harness.py")):
-        raise InputError("vtcm bench needs a source checkout (benchmarks/ next to vtcm_jax/); "
-                         "clone the repository and `pip install -e .`")
+        raise InputError(
+            "vtcm bench needs a source checkout (benchmarks/ next to vtcm_jax/); "
+            "clone the repository and `pip install -e .`"
+        )
     scripts = _SETS["quick" if args.quick else "gpu" if args.gpu else "cpu"]
     if args.only:
-        want = {f"bench_{w.strip().removeprefix('bench_').removesuffix('.py')}.py"
-                for w in args.only.split(",")}
+        want = {
+            f"bench_{w.strip().removeprefix('bench_').removesuffix('.py')}.py"
+            for w in args.only.split(",")
+        }
         unknown = want - {s[0] for s in scripts}
         if unknown:
             raise InputError(f"--only: unknown benchmark(s) {', '.join(sorted(unknown))}")

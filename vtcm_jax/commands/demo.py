@@ -30,17 +30,34 @@ Units: m, kg, N, s.
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("demo", help="run the framework end to end on paper30 (MJX, CPU)",
-                              description=_HELP,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", default="vtcm_demo", metavar="DIR", help="output folder (default vtcm_demo)")
+    p = subparsers.add_parser(
+        "demo",
+        help="run the framework end to end on paper30 (MJX, CPU)",
+        description=_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--out", default="vtcm_demo", metavar="DIR", help="output folder (default vtcm_demo)"
+    )
     p.add_argument("--objects", default="paper30", metavar="paper30|SPEC.json")
-    p.add_argument("--seed", type=int, default=0, help="seed of poses, pushes and noise (default 0)")
-    p.add_argument("--orders", type=int, default=0, metavar="K",
-                   help="also run K random object orders at once (default 0: off)")
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed of poses, pushes and noise (default 0)"
+    )
+    p.add_argument(
+        "--orders",
+        type=int,
+        default=0,
+        metavar="K",
+        help="also run K random object orders at once (default 0: off)",
+    )
     p.add_argument("--sigma-points", type=int, default=100, help="C (default 100)")
-    p.add_argument("--force-noise", type=float, default=0.3, metavar="N",
-                   help="std of the simulated force sensor noise, N (default 0.3)")
+    p.add_argument(
+        "--force-noise",
+        type=float,
+        default=0.3,
+        metavar="N",
+        help="std of the simulated force sensor noise, N (default 0.3)",
+    )
     p.set_defaults(func=run)
 
 
@@ -85,8 +102,9 @@ def run(args) -> int:
         flat = X.flat_baseline(prep.data, k_flat, params, options=opts)
         jax.block_until_ready(flat)
         bar.update()
-        hist, gp_s, gp_all = X.lifelong(prep.data, jnp.arange(n), k_loop, params, options=opts,
-                                        capacity=cap)
+        hist, gp_s, gp_all = X.lifelong(
+            prep.data, jnp.arange(n), k_loop, params, options=opts, capacity=cap
+        )
         jax.block_until_ready(hist)
         bar.update()
     spread = None
@@ -94,32 +112,61 @@ def run(args) -> int:
         rng = np.random.default_rng(args.seed)
         orders = jnp.asarray(np.stack([rng.permutation(n) for _ in range(args.orders)]))
         with tqdm(total=1, desc=f"{args.orders} orders (batched)", file=sys.stderr) as bar:
-            hk, _, _ = X.lifelong_orders(prep.data, orders, jax.random.split(k_orders, args.orders),
-                                         params, options=opts, capacity=cap)
+            hk, _, _ = X.lifelong_orders(
+                prep.data,
+                orders,
+                jax.random.split(k_orders, args.orders),
+                params,
+                options=opts,
+                capacity=cap,
+            )
             jax.block_until_ready(hk)
             bar.update()
         spread = report.order_spread(hk)
     seconds = time.time() - t0
-    doc = report.summary(prep.names, prep.data.gt_mass, hist, flat.means[:, :, 3],
-                         flat.covs[:, :, 3, 3], prep.dt, seconds, orders=spread)
+    doc = report.summary(
+        prep.names,
+        prep.data.gt_mass,
+        hist,
+        flat.means[:, :, 3],
+        flat.covs[:, :, 3, 3],
+        prep.dt,
+        seconds,
+        orders=spread,
+    )
     write_json_atomic(os.path.join(args.out, "summary.json"), doc)
     keep = np.asarray(gp_s.mask)
-    save_gp_dataset(os.path.join(args.out, "cmgp.json"), np.asarray(gp_s.X)[keep],
-                    np.asarray(gp_s.y)[keep], extra={"note": "surprise CM-GP dataset from vtcm demo"})
-    figs = report.figures(args.out, prep.data.gt_mass, hist, flat.means[:, :, 3], prep.dt, gp_s,
-                          gp_all)
-    print(f"{n} objects in {seconds:.0f} s -> {args.out}/summary.json, " +
-          ", ".join(os.path.basename(f) for f in figs))
-    print(f"final mass MSE: with CM {doc['mse_final_cm']:.4g} kg^2, flat {doc['mse_final_flat']:.4g} kg^2; "
-          f"mean time to 10 %: with CM {doc['mean_t_converge_cm']:.2f} s, flat "
-          f"{doc['mean_t_converge_flat']:.2f} s")
+    save_gp_dataset(
+        os.path.join(args.out, "cmgp.json"),
+        np.asarray(gp_s.X)[keep],
+        np.asarray(gp_s.y)[keep],
+        extra={"note": "surprise CM-GP dataset from vtcm demo"},
+    )
+    figs = report.figures(
+        args.out, prep.data.gt_mass, hist, flat.means[:, :, 3], prep.dt, gp_s, gp_all
+    )
+    print(
+        f"{n} objects in {seconds:.0f} s -> {args.out}/summary.json, "
+        + ", ".join(os.path.basename(f) for f in figs)
+    )
+    print(
+        f"final mass MSE: with CM {doc['mse_final_cm']:.4g} kg^2, "
+        f"flat {doc['mse_final_flat']:.4g} kg^2; "
+        f"mean time to 10 %: with CM {doc['mean_t_converge_cm']:.2f} s, flat "
+        f"{doc['mean_t_converge_flat']:.2f} s"
+    )
     j = min(15, n) - 1
-    print(f"CM-GP MSE after {j + 1} interactions: surprise {doc['gp_mse_surprise'][j]:.4g}, "
-          f"all points {doc['gp_mse_all'][j]:.4g}; data used {100 * doc['data_used_fraction']:.0f} %")
+    print(
+        f"CM-GP MSE after {j + 1} interactions: surprise {doc['gp_mse_surprise'][j]:.4g}, "
+        f"all points {doc['gp_mse_all'][j]:.4g}; data used {100 * doc['data_used_fraction']:.0f} %"
+    )
     if spread:
         g = spread["gp_mse_surprise"]
-        print(f"{spread['K']} orders: CM-GP MSE after {spread['after_interactions']} interactions "
-              f"{g['mean']:.4g} +- {g['std']:.4g} (min {g['min']:.4g}, max {g['max']:.4g}); data used "
-              f"{100 * spread['data_used_fraction']['mean']:.0f} +- "
-              f"{100 * spread['data_used_fraction']['std']:.0f} %")
+        print(
+            f"{spread['K']} orders: CM-GP MSE after {spread['after_interactions']} interactions "
+            f"{g['mean']:.4g} +- {g['std']:.4g} (min {g['min']:.4g}, max {g['max']:.4g}); "
+            "data used "
+            f"{100 * spread['data_used_fraction']['mean']:.0f} +- "
+            f"{100 * spread['data_used_fraction']['std']:.0f} %"
+        )
     return 0

@@ -31,16 +31,26 @@ Exit code 0 if every file was estimated, 1 if some failed, 2 on bad arguments.
 
 
 def register(subparsers) -> None:
-    p = subparsers.add_parser("estimate", help="batch re-estimation of logged interactions",
-                              description=_HELP,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser(
+        "estimate",
+        help="batch re-estimation of logged interactions",
+        description=_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("logs", nargs="+", metavar="LOG_OR_DIR", help=".h5 files or folders of them")
     p.add_argument("--prior", default="flat", metavar="flat|cm|FILE")
-    p.add_argument("--gp", default=os.path.join("vtcm_demo", "cmgp.json"),
-                   help="CM-GP dataset used by --prior cm (default vtcm_demo/cmgp.json)")
+    p.add_argument(
+        "--gp",
+        default=os.path.join("vtcm_demo", "cmgp.json"),
+        help="CM-GP dataset used by --prior cm (default vtcm_demo/cmgp.json)",
+    )
     p.add_argument("--out", default="results.json", help="results file (default results.json)")
-    p.add_argument("--chunk", type=int, default=None,
-                   help="interactions per batched call (default 32 on CPU, 1024 on GPU)")
+    p.add_argument(
+        "--chunk",
+        type=int,
+        default=None,
+        help="interactions per batched call (default 32 on CPU, 1024 on GPU)",
+    )
     p.add_argument("--sigma-points", type=int, default=100, help="C (default 100)")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=run)
@@ -80,13 +90,21 @@ def run(args) -> int:
 
     def on_error(path, msg):
         failed.append(path)
-        tqdm.write(f"vtcm: skipped {msg if msg.startswith(path) else f'{path}: {msg}'}",
-                   file=sys.stderr)
+        tqdm.write(
+            f"vtcm: skipped {msg if msg.startswith(path) else f'{path}: {msg}'}", file=sys.stderr
+        )
 
     with tqdm(total=len(paths), desc="estimate", unit="log", file=sys.stderr) as bar:
-        doc = reestimate(paths, prior=prior, out=args.out, chunk=chunk, seed=args.seed,
-                         options=F.FilterOptions(n_sigma=args.sigma_points),
-                         progress=bar.update, on_error=on_error)
+        doc = reestimate(
+            paths,
+            prior=prior,
+            out=args.out,
+            chunk=chunk,
+            seed=args.seed,
+            options=F.FilterOptions(n_sigma=args.sigma_points),
+            progress=bar.update,
+            on_error=on_error,
+        )
     res = doc["results"]
     print(f"{len(res)} interactions estimated, {len(doc['errors'])} failed -> {args.out}")
     gts = [(r["mass_mean"], r["gt_mass"]) for r in res.values() if "gt_mass" in r]
@@ -94,6 +112,8 @@ def run(args) -> int:
         import numpy as np
 
         m, g = np.array(gts).T
-        print(f"mass error vs ground truth: median {np.median(np.abs(m - g) / g) * 100:.1f} %, "
-              f"MSE {np.mean((m - g) ** 2):.4g} kg^2")
+        print(
+            f"mass error vs ground truth: median {np.median(np.abs(m - g) / g) * 100:.1f} %, "
+            f"MSE {np.mean((m - g) ** 2):.4g} kg^2"
+        )
     return 1 if doc["errors"] else 0
