@@ -29,6 +29,11 @@ from vtcm_jax.surprise import ALPHA
 from vtcm_jax.estimator import InteractionModel, estimate
 
 TOLERANCE = 0.10  # "converged" = within 10 % of the truth
+# A8 in the loop: the CM-GP's predictive std is floored at PRIOR_STD_MIN and its white noise at
+# NOISE_MIN (normalised units). paper30 pairs equal shapes with different masses; a GP that has
+# seen one twin would otherwise predict the other's mass to +-0.01 kg and pin the filter to it.
+PRIOR_STD_MIN = 0.08  # kg
+NOISE_MIN = 1e-2  # lower bound of sigma_n^2 / s_y^2
 
 
 class LoopData(NamedTuple):
@@ -64,7 +69,7 @@ def prior_belief(pose0, mean, var, *, pose_var=(1e-6, 1e-6, 1e-4)) -> F.Belief:
 
 
 def _gp_mse(gp, beta, gt):
-    mu, _ = cmgp._predict(gp, beta, True, cmgp.SIGMA_MIN, cmgp.M_MIN)
+    mu, _ = cmgp._predict(gp, beta, True, PRIOR_STD_MIN, cmgp.M_MIN)
     return jnp.mean((mu - gt) ** 2)
 
 
@@ -78,14 +83,14 @@ def lifelong(data: LoopData, order, key, params: F.FilterParams, *, alpha=ALPHA,
     """
     n = order.shape[0]
     gp0 = cmgp.empty(capacity)
-    bounds = cmgp.Bounds()
+    bounds = cmgp.Bounds(noise=(NOISE_MIN, cmgp.Bounds().noise[1]))
     keys = jax.random.split(key, n)
 
     def body(carry, xs):
         gp_s, gp_all, seen = carry
         i, k = xs
         beta = data.beta[i]
-        mean0, var0 = cmgp._predict(gp_s, beta[None], True, cmgp.SIGMA_MIN, cmgp.M_MIN)
+        mean0, var0 = cmgp._predict(gp_s, beta[None], True, PRIOR_STD_MIN, cmgp.M_MIN)
         mean0, var0 = mean0[0], var0[0]
         take = lambda tree: jax.tree.map(lambda a: a[i], tree)
         res = estimate(prior_belief(data.pose0[i], mean0, var0), take(data.obs), take(data.model),

@@ -230,7 +230,9 @@ def filter_step(
     lse = jax.scipy.special.logsumexp(logw)
     w = jnp.exp(logw - lse)
     ess = 1.0 / jnp.sum(w**2)
-    phi_bar = w @ chi2[:, 3]
+    # the constraint m > 0 also holds for the reported mean (weights on raw draws can put it
+    # below 0 for light objects early in a push); the variance is left as estimated
+    phi_bar = jnp.maximum(w @ chi2[:, 3], params.m_min)
     # unbiased weighted variance (reliability weights): divide by 1 - sum w^2 = 1 - 1/ESS
     V = w @ (chi2[:, 3] - phi_bar) ** 2 / jnp.maximum(1.0 - 1.0 / ess, 1.0 / C)
     if options.mass_variance == "literal":

@@ -99,7 +99,7 @@ def _save(fig, path):
     d = os.path.dirname(os.path.abspath(path))
     fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=".png")
     os.close(fd)
-    fig.savefig(tmp, dpi=120, bbox_inches="tight")
+    fig.savefig(tmp, dpi=120)
     os.replace(tmp, path)
 
 
@@ -107,10 +107,7 @@ def figures(
     out: str, gt, hist: LoopHistory, flat_means, dt: float, gp_s: cmgp.Model, gp_all: cmgp.Model
 ) -> list[str]:
     """Write the paper's figures as PNG files into ``out``; returns their paths."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot: leaves the caller's backend alone
 
     gt = np.asarray(gt)
     order = np.asarray(hist.order)
@@ -119,7 +116,8 @@ def figures(
     t = np.arange(cm_m.shape[1]) * dt
     paths = []
 
-    fig, ax = plt.subplots(figsize=(5, 3.2))
+    fig = Figure(figsize=(5, 3.2), layout="constrained")
+    ax = fig.subplots()
     ax.plot(t, np.mean((cm_m - gt[order, None]) ** 2, 0), "b-", label="with CM prior")
     ax.plot(t, np.mean((flat_m - gt[order, None]) ** 2, 0), "r-", label="without CM (flat prior)")
     ax.set(
@@ -133,7 +131,8 @@ def figures(
     _save(fig, paths[-1])
 
     k = np.arange(1, len(order) + 1)
-    fig, axs = plt.subplots(1, 3, figsize=(15, 3.4), layout="constrained")
+    fig = Figure(figsize=(15, 3.4), layout="constrained")
+    axs = fig.subplots(1, 3)
     axs[0].plot(k, hist.gp_mse_surprise, "b.-", label="with surprise")
     axs[0].plot(k, hist.gp_mse_all, "k.--", label="without surprise (all points)")
     axs[0].set(
@@ -169,7 +168,8 @@ def figures(
         np.stack([np.full_like(a, 0.5), np.full_like(a, 0.5), a, a, a], 1), gp_s.X.dtype
     )
     scale = np.sqrt(3) * a
-    fig, ax = plt.subplots(figsize=(5, 3.2))
+    fig = Figure(figsize=(5, 3.2), layout="constrained")
+    ax = fig.subplots()
     for gp, col, lab in ((gp_s, "b", "with surprise"), (gp_all, "k", "without surprise")):
         mu, var = (np.asarray(v) for v in cmgp.predict(gp, Xq))
         ax.plot(scale, mu, col + "-", label=lab)
@@ -182,5 +182,4 @@ def figures(
     ax.legend()
     paths.append(os.path.join(out, "fig7_cmgp_scale.png"))
     _save(fig, paths[-1])
-    plt.close("all")
     return paths
