@@ -119,6 +119,7 @@ def make_group(specs: list[ObjectSpec]) -> SimGroup:
         # MuJoCo flags geoms at their body's origin as "same frame" (static metadata in MJX);
         # which contact geoms sit at the origin differs by object, so compute every frame
         m.geom_sameframe[:] = 0
+        m.opt.iterations, m.opt.ls_iterations = scene.ITERATIONS, scene.LS_ITERATIONS
     models = [mjx.put_model(m) for m in mjms]
     # a NumPy copy of geom_rbound kept for height-field collisions only (there are none here);
     # it is static metadata, so make it identical across the group

@@ -48,6 +48,15 @@ load; at the default ``impratio = 1`` a push 14 deg off a face normal drifted 3-
 analytic prediction in 5 s, growing with the mass, and ``impratio = 10`` cut that to 0.4-1.3 mm
 (benchmarks/validate_push.py).
 
+Solver budget (the ``"mjx"`` models only, set by :func:`vtcm_jax.sim.rollout.make_group`):
+Newton with at most ``ITERATIONS = 8`` iterations and ``LS_ITERATIONS = 10`` line-search steps
+per physics step (MuJoCo's defaults are 100 and 50; CPU MuJoCo keeps them: with 8 / 10 its
+solver lost the table contacts in tests/test_objects.py). MuJoCo stops early at
+``tolerance = 1e-8``, a level float32 MJX never reaches, and under ``vmap`` the loop runs until
+every batch element stops, so MJX ran all 100 iterations every step: 8 / 10 run the paper30
+pushes 2.4x faster with the same validation figures (median position error 0.14 mm, every
+force within 0.4 %), while 4 / 8 lost the finger contact on some pushes.
+
 Two variants of the scene (same bodies and joints, so the same ``qpos``):
 
 * ``"mujoco"`` (:func:`build_model` default): the object's true geom (box, cylinder, ellipsoid or
@@ -83,6 +92,7 @@ KP = 20000.0  # N/m, pusher position servo
 KV = 200.0  # N s/m, critical damping 2 sqrt(KP PAD_MASS)
 IMPRATIO = 10.0  # friction 10x stiffer than normal: less creep at the finger (see docstring)
 MU_R = 0.5
+ITERATIONS, LS_ITERATIONS = 8, 10  # MJX Newton budget (see module docstring)
 GROUP_SHAPE, GROUP_TABLE, GROUP_PUSHER, GROUP_SUPPORT = 0, 1, 2, 3
 GROUP_HIDDEN = 4  # MJX contact geoms that the cameras must not see (walls, cylinder)
 RAY_GROUPS = (1, 1, 1, 0, 0, 0)  # what the cameras see: shape, table, pusher (not the supports)
