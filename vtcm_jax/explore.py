@@ -76,7 +76,7 @@ def _gp_mse(gp, beta, gt):
 @partial(jax.jit, static_argnames=("options", "capacity", "gp_steps", "form"))
 def lifelong(data: LoopData, order, key, params: F.FilterParams, *, alpha=ALPHA,
              options: F.FilterOptions = F.FilterOptions(), capacity: int = cmgp.CAPACITY,
-             gp_steps: int = 60, form: str = "mahalanobis"):
+             gp_steps: int = 30, form: str = "mahalanobis"):
     """Run the loop over ``order [n]`` (object indices) as one ``lax.scan``; vmappable.
 
     Returns ``(LoopHistory, final surprise GP, final all-points GP)``.
