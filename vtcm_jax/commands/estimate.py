@@ -116,4 +116,5 @@ def run(args) -> int:
             f"mass error vs ground truth: median {np.median(np.abs(m - g) / g) * 100:.1f} %, "
             f"MSE {np.mean((m - g) ** 2):.4g} kg^2"
         )
-    return 1 if doc["errors"] else 0
+    ids = {os.path.splitext(os.path.basename(p))[0] for p in paths}
+    return 1 if ids & set(doc["errors"]) else 0  # only this run's files count

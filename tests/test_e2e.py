@@ -1,0 +1,79 @@
+"""End to end: `vtcm demo` on a 3-object set in MJX (views, EMS, CM-GP, pushes, dual filter,
+surprise), then `vtcm estimate` on logs of the same scene with the demo's CM-GP as the prior.
+Small on purpose (3 objects, C = 32) so that CI runs it in a couple of minutes."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from vtcm_jax.cli import main
+
+SPEC = {"objects": [
+    {"name": "box_a", "shape": {"type": "box", "half_extents": [0.04, 0.03, 0.025]}, "mass": 0.3},
+    {"name": "cyl_b", "shape": {"type": "cylinder", "radius": 0.035, "half_height": 0.04},
+     "mass": 0.6},
+    {"name": "ell_c", "shape": {"type": "ellipsoid", "semi_axes": [0.045, 0.035, 0.03]},
+     "mass": 0.45},
+]}
+
+
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    d = tmp_path_factory.mktemp("e2e")
+    spec = d / "three.json"
+    spec.write_text(json.dumps(SPEC))
+    out = d / "demo"
+    rc = main(["demo", "--objects", str(spec), "--out", str(out), "--sigma-points", "32",
+               "--seed", "1"])
+    assert rc == 0
+    return d, out
+
+
+def test_demo_writes_summary_figures_and_gp(demo):
+    _, out = demo
+    doc = json.loads((out / "summary.json").read_text())
+    objs = doc["objects"]
+    assert [o["name"] for o in objs] == ["box_a", "cyl_b", "ell_c"]
+    for o in objs:
+        for k in ("gt_mass", "prior_mean", "prior_std", "final_mass_cm", "final_mass_flat",
+                  "t_converge_cm", "t_converge_flat", "surprise", "added"):
+            assert k in o
+        # a 5 s push recovers the mass to within 25 % with either prior
+        assert abs(o["final_mass_cm"] - o["gt_mass"]) < 0.25 * o["gt_mass"]
+        assert abs(o["final_mass_flat"] - o["gt_mass"]) < 0.25 * o["gt_mass"]
+        assert o["prior_std"] > 0
+    assert objs[0]["added"] and objs[0]["prior_mean"] == pytest.approx(0.5)  # A9
+    assert len(doc["gp_mse_surprise"]) == len(doc["gp_mse_all"]) == 3
+    assert 0 < doc["data_used_fraction"] <= 1
+    assert np.isfinite(doc["mse_final_cm"]) and np.isfinite(doc["mse_final_flat"])
+    for f in ("fig5_mass_mse.png", "fig6_cmgp.png", "fig7_cmgp_scale.png"):
+        assert (out / f).stat().st_size > 10_000
+    gp = json.loads((out / "cmgp.json").read_text())
+    assert len(gp["X"]) == sum(o["added"] for o in objs) and len(gp["X"][0]) == 5
+
+
+def test_simulate_then_estimate_with_the_demo_prior(demo, capsys):
+    d, out = demo
+    logs = d / "logs"
+    assert main(["simulate", "--objects", str(d / "three.json"), "--out", str(logs),
+                 "--seed", "2", "--force-noise", "0.3"]) == 0
+    files = sorted(os.listdir(logs))
+    assert len(files) == 3
+    (logs / "broken.h5").write_text("not hdf5")  # a bad file must not stop the batch
+    res = d / "results.json"
+    rc = main(["estimate", str(logs), "--prior", "cm", "--gp", str(out / "cmgp.json"),
+               "--out", str(res), "--sigma-points", "32"])
+    assert rc == 1  # one file failed
+    doc = json.loads(res.read_text())
+    assert set(doc["errors"]) == {"broken"}
+    assert len(doc["results"]) == 3
+    for r in doc["results"].values():
+        assert abs(r["mass_mean"] - r["gt_mass"]) < 0.25 * r["gt_mass"]
+        assert len(r["mass_trajectory"]) == 51
+    # resumable: a second run skips the finished ids
+    assert main(["estimate", str(logs / files[0]), "--out", str(res)]) == 0
+    assert len(json.loads(res.read_text())["results"]) == 3
