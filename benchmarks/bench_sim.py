@@ -1,7 +1,7 @@
 """Simulated 5 s MJX pushes per second (physics only, and with the 50 observation images).
 
-The boxes of paper30 (all objects share one compiled program; sizes and masses are data), so a batch is one compiled
-program; batch elements cycle through the boxes and push through the centre.
+The boxes of paper30 (every object shares one compiled program; sizes and masses are data);
+batch elements cycle through the boxes and push through the centre.
 
     python benchmarks/bench_sim.py [--sizes 1,30,1000] [--duration 5] [--no-images] [--quick]
 """
