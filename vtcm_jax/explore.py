@@ -115,9 +115,27 @@ def lifelong(data: LoopData, order, key, params: F.FilterParams, *, alpha=ALPHA,
     return LoopHistory(order=order, **out), gp_s, gp_all
 
 
-def lifelong_orders(data: LoopData, orders, keys, params: F.FilterParams, **kw):
-    """``K`` orders at once: ``vmap`` of :func:`lifelong` over ``orders [K, n]``, ``keys [K]``."""
-    return jax.vmap(lambda o, k: lifelong(data, o, k, params, **kw))(orders, keys)
+@partial(jax.jit, static_argnames=("options", "capacity", "gp_steps", "form"))
+def _orders(orders, keys, data, params, alpha, *, options, capacity, gp_steps, form):
+    one = lambda o, k: lifelong(data, o, k, params, alpha=alpha, options=options,
+                                capacity=capacity, gp_steps=gp_steps, form=form)
+    return jax.vmap(one)(orders, keys)
+
+
+def lifelong_orders(data: LoopData, orders, keys, params: F.FilterParams, *, alpha=ALPHA,
+                    options: F.FilterOptions = F.FilterOptions(), capacity: int = cmgp.CAPACITY,
+                    gp_steps: int = 30, form: str = "mahalanobis"):
+    """``K`` orders at once: ``vmap`` of :func:`lifelong` over ``orders [K, n]``, ``keys [K]``.
+
+    With several devices the orders are split over them (:mod:`vtcm_jax.sharding`).
+    """
+    fn = partial(_orders, options=options, capacity=capacity, gp_steps=gp_steps, form=form)
+    shared = (data, params, jnp.float32(alpha))
+    if jax.device_count() > 1:
+        from vtcm_jax import sharding
+
+        return sharding.map_sharded(fn, (orders, keys), shared)
+    return fn(orders, keys, *shared)
 
 
 def flat_baseline(data: LoopData, key, params: F.FilterParams, *,

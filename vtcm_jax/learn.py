@@ -65,6 +65,13 @@ def _with_soft(model: InteractionModel, soft) -> InteractionModel:
     return model._replace(soft=jax.tree.map(lambda a: jnp.broadcast_to(a, (n,)), soft))
 
 
+def _filter(t: Tunables, prior, obs, model, keys, options):
+    """The batched filter with the soft renderer at the parameters ``t``."""
+    params, soft = from_tunables(t)
+    return F.run_batch(prior, obs, _with_soft(model, soft), params, keys=keys,
+                       process_fn=process, observe_fn=observe_soft, options=options)
+
+
 @partial(jax.jit, static_argnames=("options",))
 def loss_fn(
     t: Tunables,
@@ -78,17 +85,7 @@ def loss_fn(
     options: F.FilterOptions = F.FilterOptions(),
 ):
     """Scalar training loss over a batch of interactions (see module docstring)."""
-    params, soft = from_tunables(t)
-    res = F.run_batch(
-        prior,
-        obs,
-        _with_soft(model, soft),
-        params,
-        keys=keys,
-        process_fn=process,
-        observe_fn=observe_soft,
-        options=options,
-    )
+    res = _filter(t, prior, obs, model, keys, options)
     m = res.means[:, 1:, 3]
     rel = (m - gt_mass[:, None]) / gt_mass[:, None]
     P = res.covs[:, -1, 3, 3]
@@ -104,17 +101,7 @@ def final_errors(
     t: Tunables, prior, obs, model, gt_mass, keys, options: F.FilterOptions = F.FilterOptions()
 ):
     """Per-interaction final relative mass error and time-averaged squared relative error."""
-    params, soft = from_tunables(t)
-    res = F.run_batch(
-        prior,
-        obs,
-        _with_soft(model, soft),
-        params,
-        keys=keys,
-        process_fn=process,
-        observe_fn=observe_soft,
-        options=options,
-    )
+    res = _filter(t, prior, obs, model, keys, options)
     m = res.means[:, :, 3]
     rel = (m - gt_mass[:, None]) / gt_mass[:, None]
     return jnp.abs(rel[:, -1]), jnp.mean(rel[:, 1:] ** 2, axis=1)

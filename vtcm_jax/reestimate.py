@@ -19,12 +19,13 @@ import os
 import tempfile
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from functools import partial
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vtcm_jax import cmgp
+from vtcm_jax import cmgp, sharding
 from vtcm_jax import filter as F
 from vtcm_jax.errors import InputError
 from vtcm_jax.estimator import estimate_batch, model_from_log
@@ -222,6 +223,11 @@ def reestimate(
     return doc
 
 
+@partial(jax.jit, static_argnames=("options",))
+def _estimate_chunk(prior, obs, model, keys, params, *, options):
+    return estimate_batch(prior, obs, model, params, keys=keys, options=options)
+
+
 def _pad_to(tree, n):
     m = jax.tree.leaves(tree)[0].shape[0]
     if m == n:
@@ -241,14 +247,13 @@ def _run_group(items, prior, params, options, chunk, key, doc, seed):
     fits = jax.tree.map(lambda a: a[: len(inters)], fit_superquadrics(pts, mask))
     pri, obs, models, betas = build_inputs(inters, fits, prior, seed=seed)
     n = len(inters)
-    res = estimate_batch(
-        _pad_to(pri, chunk),
-        _pad_to(obs, chunk),
-        _pad_to(models, chunk),
-        params,
-        keys=jax.random.split(key, chunk),
-        options=options,
-    )
+    batched = (_pad_to(pri, chunk), _pad_to(obs, chunk), _pad_to(models, chunk),
+               jax.random.split(key, chunk))
+    fn = partial(_estimate_chunk, options=options)
+    if jax.device_count() > 1:  # split the chunk over every device (and host)
+        res = sharding.map_sharded(fn, batched, (params,))
+    else:
+        res = fn(*batched, params)
     means = np.asarray(res.means[:n, :, 3])
     var = np.asarray(res.covs[:n, :, 3, 3])
     for i, (rid, p, it) in enumerate(items):
