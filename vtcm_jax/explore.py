@@ -26,7 +26,7 @@ from vtcm_jax import cmgp
 from vtcm_jax import filter as F
 from vtcm_jax import surprise as surprise_mod
 from vtcm_jax.surprise import ALPHA
-from vtcm_jax.estimator import InteractionModel, estimate
+from vtcm_jax.estimator import InteractionModel, estimate, model_from_log
 
 TOLERANCE = 0.10  # "converged" = within 10 % of the truth
 # A8 in the loop: the CM-GP's predictive std is floored at PRIOR_STD_MIN and its white noise at
@@ -215,7 +215,6 @@ def prepare(specs, *, seed: int = 0, n_points: int = 2048, sigma_force: float = 
     (batched, one compiled program) with 64 x 64 ray-cast observations and the pad's force reading
     (Gaussian sensor noise ``sigma_force`` N, ``sigma_depth`` m).
     """
-    from vtcm_jax import push as push_model
     from vtcm_jax.pointcloud import pad_clouds
     from vtcm_jax.reestimate import _cloud
     from vtcm_jax.shape import fit_superquadrics
@@ -243,14 +242,9 @@ def prepare(specs, *, seed: int = 0, n_points: int = 2048, sigma_force: float = 
         records[p.obj] = inter
     models, obss = [], []
     for i, it in enumerate(records):  # host-side packing per object
-        d = np.asarray(it.direction, np.float32)
-        path = np.asarray(it.pusher, np.float32)[:, :2] + PUSHER_RADIUS * d
         cloud, cmask = _cloud(clouds[i], n_points, rng)
-        pp = push_model.make_params(betas[i], mu=it.friction, mu_r=it.mu_r)
-        models.append(InteractionModel(pp, jnp.asarray(path), jnp.asarray(d * it.speed),
-                                       jnp.float32(it.dt), jnp.asarray(cloud), jnp.asarray(cmask),
-                                       jnp.asarray(fit_pose[i]),
-                                       it.cameras["observation"].to_camera()))
+        models.append(model_from_log(it, betas[i], fit_pose[i], cloud, cmask,
+                                     pusher_radius=PUSHER_RADIUS))
         obss.append(F.make_observations(it.images, it.forces))
     stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)
     data = LoopData(jnp.asarray(betas), jnp.asarray([s.mass for s in specs], jnp.float32),
