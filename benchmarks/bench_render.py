@@ -12,9 +12,11 @@ Host baselines (benchmarks/ref_render_numpy.py), one sigma point at a time:
   * ``numpy_vec``: vectorised over points (np.maximum.at) + log-likelihood, timed on C renders.
   Both get the forces precomputed (the JAX program also runs the push model).
 
-Device limits recorded beside it: memory bandwidth (a large copy and a sum) and scatter
-throughput (per-render scatters of 2,048 random pixel indices into 4,097 bins, float32 min and
-int32 max, the renderer's own pattern), so the run can state the achieved fraction of each.
+Device limits recorded beside it (harness.device_limits): memory bandwidth (a large copy and a
+sum) and scatter throughput (per-render scatters of 2,048 random pixel indices into 4,097 bins,
+float32 min and int32 max, the renderer's own pattern), so the run can state the achieved
+fraction of each (``scatter_fraction`` against the vmapped int32 scatter, as in the README's
+figures; benchmarks/roofline.py uses the faster of the vmapped and flat forms).
 
     python benchmarks/bench_render.py                       # batches 1, 100, 1000
     python benchmarks/bench_render.py --sizes 1,100 --modes hard,soft
@@ -32,7 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from harness import Bench  # noqa: E402
+from harness import Bench, device_limits  # noqa: E402
 from ref_render_numpy import (  # noqa: E402
     gaussian_loglik_numpy,
     render_numpy,
@@ -91,29 +93,6 @@ def numpy_render_loglik(renderer, args, cam_np, params, r, n: int) -> float:
         img = renderer(cloud, pose0, poses[j], *cam_np)
         gaussian_loglik_numpy(np.concatenate([img.ravel(), force[j]]), z_obs, r, normalize=False)
     return (time.perf_counter() - t0) / n
-
-
-def device_limits(b: Bench, *, big: bool):
-    """Copy / reduction bandwidth and batched scatter throughput of the device."""
-    n = (1 << 28) if big else (1 << 25)  # 1 GiB on GPUs, 128 MiB here
-    x = jnp.ones(n, jnp.float32)
-    _, t_copy = b.time_jax(lambda a: a * 2.0, x, repeats=5)
-    _, t_sum = b.time_jax(jnp.sum, x, repeats=5)
-    del x
-    R = 20000 if big else 500  # renders per scatter call
-    key = jax.random.PRNGKey(1)
-    idx = jax.random.randint(key, (R, 2048), 0, 4096)
-    vals = jax.random.uniform(key, (R, 2048))
-    smin = jax.vmap(lambda i, v: jnp.full(4097, jnp.inf).at[i].min(v))
-    smax = jax.vmap(lambda i, v: jnp.zeros(4097, jnp.int32).at[i].max(
-        jax.lax.bitcast_convert_type(v, jnp.int32)))
-    _, t_min = b.time_jax(smin, idx, vals, repeats=5)
-    _, t_max = b.time_jax(smax, idx, vals, repeats=5)
-    lim = dict(copy_GBps=2 * 4 * n / t_copy / 1e9, sum_GBps=4 * n / t_sum / 1e9,
-               scatter_min_f32_Mupd_s=R * 2048 / t_min / 1e6,
-               scatter_max_i32_Mupd_s=R * 2048 / t_max / 1e6)
-    b.record(kind="device_limits", **lim)
-    return lim
 
 
 def main():

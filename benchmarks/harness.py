@@ -23,6 +23,7 @@ import time
 from importlib import metadata
 
 import jax
+import jax.numpy as jnp
 
 RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
 
@@ -109,6 +110,49 @@ class Bench:
         os.replace(tmp, path)
         print(f"  -> {path}")
         return path
+
+
+def device_limits(b: Bench, *, big: bool, record: bool = True) -> dict:
+    """Measured memory bandwidth and int32 / float32 scatter throughput of the default device.
+
+    * ``copy_GBps``: ``a * 2`` over ``n`` float32 (read + write ``8 n`` bytes); ``sum_GBps``: a sum
+      (reads ``4 n``). ``n = 2^28`` (1 GiB) on accelerators, ``2^25`` (128 MiB) on CPUs, both far
+      beyond the caches.
+    * scatters of ``R`` renders' worth of 2,048 random pixel indices into 4,097 bins each (the hard
+      renderer's pattern): ``scatter_{min_f32,max_i32}_Mupd_s`` vmapped (XLA's batched scatter),
+      ``scatter_max_i32_flat_Mupd_s`` as one flat scatter into ``R`` concatenated images (what
+      ``vtcm_jax.render._binned`` lowers a vmapped render to). ``scatter_limit_Mupd_s`` is the
+      faster of the two int32 forms: the ceiling a z-buffer render can reach on this device.
+    """
+    n = (1 << 28) if big else (1 << 25)
+    x = jnp.ones(n, jnp.float32)
+    _, t_copy = b.time_jax(lambda a: a * 2.0, x, repeats=5)
+    _, t_sum = b.time_jax(jnp.sum, x, repeats=5)
+    del x
+    R = 20000 if big else 500  # renders per scatter call
+    key = jax.random.PRNGKey(1)
+    idx = jax.random.randint(key, (R, 2048), 0, 4096)
+    vals = jax.random.uniform(key, (R, 2048))
+    bits = lambda v: jax.lax.bitcast_convert_type(v, jnp.int32)
+    smin = jax.vmap(lambda i, v: jnp.full(4097, jnp.inf).at[i].min(v))
+    smax = jax.vmap(lambda i, v: jnp.zeros(4097, jnp.int32).at[i].max(bits(v)))
+
+    def sflat(i, v):
+        off = (i + 4097 * jnp.arange(R, dtype=i.dtype)[:, None]).reshape(-1)
+        return jnp.zeros(R * 4097, jnp.int32).at[off].max(bits(v).reshape(-1), mode="drop")
+
+    _, t_min = b.time_jax(smin, idx, vals, repeats=5)
+    _, t_max = b.time_jax(smax, idx, vals, repeats=5)
+    _, t_flat = b.time_jax(sflat, idx, vals, repeats=5)
+    upd = R * 2048 / 1e6
+    lim = dict(copy_GBps=2 * 4 * n / t_copy / 1e9, sum_GBps=4 * n / t_sum / 1e9,
+               scatter_min_f32_Mupd_s=upd / t_min, scatter_max_i32_Mupd_s=upd / t_max,
+               scatter_max_i32_flat_Mupd_s=upd / t_flat)
+    lim["scatter_limit_Mupd_s"] = max(lim["scatter_max_i32_Mupd_s"],
+                                      lim["scatter_max_i32_flat_Mupd_s"])
+    if record:
+        b.record(kind="device_limits", **lim)
+    return lim
 
 
 def _fmt(v):
