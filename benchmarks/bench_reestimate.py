@@ -1,0 +1,156 @@
+"""Whole batch re-estimation (``vtcm estimate``): interactions per second from logs to masses.
+
+Synthetic pushes (vtcm_jax.synthetic: C = 100 sigma points, 2,048-point clouds, 64 x 64 images,
+50 steps of 0.1 s) are written as HDF5 logs (vtcm_jax.logs, untimed), then re-estimated by
+:func:`vtcm_jax.reestimate.reestimate` with the whole batch as one chunk: read and validate each
+file, one batched EMS fit of the initial clouds, host-side packing, one jitted, vmapped dual
+filter call (``reestimate._estimate_chunk``). The first call compiles; the second, on the same
+files, is the throughput figure (``interactions_per_s``). Stages are timed apart with the same
+functions: ``read_s`` (read_interaction + validate_cloud), ``fit_s`` (fit_superquadrics),
+``pack_s`` (build_inputs) and ``filter_s`` (the compiled ``_estimate_chunk``). Logs beyond
+``--unique`` are file copies of the first ones (writing is slow and not what is measured).
+
+Reference in the same run, on the same machine's CPU: the NumPy loop filter
+(benchmarks/ref_filter_numpy.py, Python loops over sigma points) on ``--ref-interactions``
+interactions; ``x_numpy_filter`` compares filter throughput, ``x_numpy_end_to_end`` the whole
+re-estimation against the NumPy filter alone (which does not read, fit or pack).
+
+    python benchmarks/bench_reestimate.py                    # batches 1, 100, 1000
+    python benchmarks/bench_reestimate.py --sizes 1,8 --ref-interactions 1
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import sys
+import tempfile
+import time
+
+import jax
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_filter import numpy_reference  # noqa: E402
+from harness import Bench  # noqa: E402
+
+from vtcm_jax import camera, logs, pointcloud, reestimate, shape  # noqa: E402
+from vtcm_jax import filter as F  # noqa: E402
+from vtcm_jax import synthetic as S  # noqa: E402
+
+
+def write_logs(folder, model, obs, truth, n: int, *, pusher_radius: float) -> list[str]:
+    """``n`` HDF5 logs: one per synthetic interaction, then copies of them (``syn{i:05d}.h5`` is
+    interaction ``i % B``). The logged pusher is the contact path moved back by the pusher radius
+    (re-estimation advances it again, reestimate.build_inputs)."""
+    cams = {name: logs.CameraRecord.from_camera(c) for name, c in zip(
+        logs.CAMERA_NAMES, [*camera.initial_view_cameras(), camera.observation_camera()],
+        strict=True)}
+    m, o, t = (jax.tree.map(np.asarray, x) for x in (model, obs, truth))
+    B, T = o.touch.shape[:2]
+    paths = []
+    for i in range(B):  # host-side file writing, untimed
+        vel = m.pusher_vel[i]
+        d = vel / np.linalg.norm(vel)
+        pusher = np.concatenate([m.pusher[i] - pusher_radius * d, np.full((T + 1, 1), 0.02)], 1)
+        inter = logs.Interaction(
+            name=f"syn{i}", mass=float(t.mass[i]), friction=float(m.push.mu[i]),
+            mu_r=float(m.push.mu_r[i]), beta=t.beta[i], poses=t.poses[i], cameras=cams,
+            view_depth=np.zeros((3, 120, 160), np.float32), cloud=m.cloud[i],
+            contact=m.pusher[i, 0], direction=d, speed=float(np.linalg.norm(vel)),
+            duration=float(T * m.dt[i]), dt=float(m.dt[i]), images=o.vision[i].reshape(T, 64, 64),
+            forces=o.touch[i], time=((np.arange(T) + 1) * m.dt[i]).astype(np.float32),
+            pusher=pusher)
+        paths.append(logs.write_interaction(os.path.join(folder, f"syn{i:05d}.h5"), inter))
+    for i in range(B, n):
+        paths.append(shutil.copyfile(paths[i % B], os.path.join(folder, f"syn{i:05d}.h5")))
+    return paths
+
+
+def stages(b: Bench, paths, opts, params, repeats):
+    """Seconds of each stage of ``reestimate._run_group`` on one chunk (warm)."""
+    from vtcm_jax.pointcloud import validate_cloud
+
+    t0 = time.perf_counter()
+    inters = [logs.read_interaction(p) for p in paths]
+    for it in inters:
+        validate_cloud(it.cloud, name="cloud")
+    read_s = time.perf_counter() - t0
+    pts, mask = pointcloud.pad_clouds([it.cloud for it in inters], capacity=4096)
+    t0 = time.perf_counter()  # compiled by the end-to-end calls already (same shapes)
+    fits = jax.block_until_ready(shape.fit_superquadrics(pts, mask))
+    fit_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    pri, obs, models, _ = reestimate.build_inputs(inters, fits, reestimate.Prior("flat"))
+    jax.block_until_ready((pri, obs, models))
+    pack_s = time.perf_counter() - t0
+    keys = jax.random.split(jax.random.PRNGKey(0), len(paths))
+    # the program compiled by the end-to-end calls (same shapes: no recompilation)
+    run = lambda: jax.block_until_ready(
+        reestimate._estimate_chunk(pri, obs, models, keys, params, options=opts))
+    run()
+    return dict(read_s=read_s, fit_s=fit_s, pack_s=pack_s,
+                filter_s=b.time_host(run, repeats=repeats))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--sizes", default="1,100,1000", help="comma-separated batch sizes")
+    ap.add_argument("--steps", type=int, default=50)
+    ap.add_argument("--ref-interactions", type=int, default=2,
+                    help="interactions the NumPy filter is timed on (0: skip)")
+    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--unique", type=int, default=100, help="distinct interactions written")
+    ap.add_argument("--tmp", default=None, help="folder for the logs (default: a temporary one)")
+    a = ap.parse_args(argv)
+    from vtcm_jax.sim.scene import PUSHER_RADIUS
+
+    b = Bench("reestimate")
+    params = F.default_params()
+    opts = F.FilterOptions()
+    sizes = [int(s) for s in a.sizes.split(",")]
+    model, obs, truth = S.make_interactions(jax.random.PRNGKey(7), min(a.unique, max(sizes)),
+                                              steps=a.steps)
+    ref_step_s = None
+    if a.ref_interactions:
+        ref_step_s = numpy_reference(model, obs, truth, params, a.ref_interactions, a.steps,
+                                     opts.n_sigma)
+        b.record(kind="numpy_filter", interactions=a.ref_interactions, step_s=ref_step_s,
+                 interactions_per_s=1 / (ref_step_s * a.steps))
+    with tempfile.TemporaryDirectory(dir=a.tmp) as tmp:
+        t0 = time.perf_counter()
+        paths = write_logs(tmp, model, obs, truth, max(sizes), pusher_radius=PUSHER_RADIUS)
+        b.record(kind="logs", files=len(paths), unique=len(truth.mass),
+                 write_s=time.perf_counter() - t0,
+                 mb_per_file=os.path.getsize(paths[0]) / 1e6)
+        for n in sizes:
+            run = lambda n=n: reestimate.reestimate(paths[:n], prior=reestimate.Prior("flat"),
+                                                    chunk=n, params=params, options=opts)
+            t0 = time.perf_counter()
+            doc = run()  # compiles the fit and the filter for this chunk size
+            cold_s = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            doc = run()
+            warm_s = time.perf_counter() - t0
+            assert len(doc["results"]) == n, doc["errors"]
+            est = np.array([doc["results"][f"syn{i:05d}"]["mass_mean"] for i in range(n)])
+            gt = np.asarray(truth.mass)[np.arange(n) % len(truth.mass)]
+            rel = np.abs(est - gt) / gt
+            row = dict(kind="reestimate", batch=n, steps=a.steps, sigma_points=opts.n_sigma,
+                       first_call_s=cold_s, run_s=warm_s, interactions_per_s=n / warm_s,
+                       **stages(b, paths[:n], opts, params, a.repeats),
+                       median_mass_rel_err=float(np.median(rel)))
+            row["filter_interactions_per_s"] = n / row["filter_s"]
+            if ref_step_s is not None:
+                ref_ips = 1 / (ref_step_s * a.steps)
+                row.update(numpy_filter_interactions_per_s=ref_ips,
+                           x_numpy_filter=row["filter_interactions_per_s"] / ref_ips,
+                           x_numpy_end_to_end=row["interactions_per_s"] / ref_ips)
+            b.record(**row)
+    b.save()
+
+
+if __name__ == "__main__":
+    main()
