@@ -1,0 +1,129 @@
+"""Robot variant of the push scene (vtcm_jax.sim.robots): UR5e + Robotiq pushing, Panda camera.
+
+Everything runs in CPU MuJoCo with nothing to compile (a scene builds in about 0.2 s, a 1 s push
+in about 0.05 s). Tests that need robosuite's robot models skip when they are absent; the
+missing-models message is tested without them.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+
+import numpy as np
+import pytest
+
+from vtcm_jax import camera as cam_mod
+from vtcm_jax.cli import main
+from vtcm_jax.errors import InputError
+from vtcm_jax.logs import read_interaction
+from vtcm_jax.sim import dataset, robots
+from vtcm_jax.sim.objects import parse_spec
+
+HEAVY = {"objects": [{"name": "heavy", "shape": {"type": "box",
+                                                 "half_extents": [0.04, 0.03, 0.025]},
+                      "mass": 2.0}]}
+
+
+def _have_models() -> bool:
+    try:
+        robots.asset_dir()
+    except InputError:
+        return False
+    return True
+
+
+needs_models = pytest.mark.skipif(
+    not _have_models(),
+    reason="robosuite's robot models are absent (pip install 'vtcm-jax[robots]')")
+
+
+def test_missing_models_message(monkeypatch, tmp_path, capsys):
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec",
+                        lambda name, *a, **k: None if name == "robosuite" else real(name, *a, **k))
+    with pytest.raises(InputError, match=r"vtcm-jax\[robots\]") as e:
+        robots.asset_dir()
+    assert "\n" not in str(e.value) and "robosuite" in str(e.value)
+    spec = tmp_path / "spec.json"
+    spec.write_text(json.dumps(HEAVY))
+    rc = main(["simulate", "--robot", "ur5e-panda", "--objects", str(spec),
+               "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "vtcm-jax[robots]" in err and len(err.splitlines()) == 1
+
+
+@pytest.fixture(scope="module")
+def heavy():
+    spec = parse_spec(HEAVY)[0]
+    return spec, robots.RobotScene(spec)
+
+
+def _centre_push(spec, phi=np.pi, yaw=0.2):
+    pose0 = np.array([0.0, 0.0, yaw])
+    c, d = dataset.boundary_push(spec, pose0, phi)  # through the centre
+    return pose0, c, d
+
+
+@needs_models
+def test_scene_compiles_and_arms_hold_still(heavy):
+    spec, rs = heavy
+    m = rs.model
+    assert rs.ur_act.size == 6 and rs.pa_act.size == 7
+    # nothing of the robots collides but the pad, and the rays never see them
+    robot = m.geom_group == robots.GROUP_ROBOT
+    assert np.all(m.geom_contype[robot] == 0) and np.all(m.geom_conaffinity[robot] == 0)
+    assert m.geom_contype[rs.pad_geom] == 2
+    pose0, c, d = _centre_push(spec)
+    r = robots.push(rs, pose0, c, d, speed=0.0, duration=0.5, object_present=False)
+    assert r.tip_error.max() < 1e-4  # 0.1 mm
+    assert r.camera_drift < 1e-6
+    q = r.qpos[:, np.concatenate([rs.ur_q, rs.pa_q])]
+    assert np.abs(q - q[0]).max() < 1e-4  # rad
+    # the Panda-held camera has the MJX scene's observation camera pose
+    obs = cam_mod.observation_camera()
+    np.testing.assert_allclose(np.asarray(r.camera.R_cw), np.asarray(obs.R_cw), atol=1e-5)
+    np.testing.assert_allclose(np.asarray(r.camera.t_cw), np.asarray(obs.t_cw), atol=1e-5)
+
+
+@needs_models
+def test_controller_tracks_a_straight_line(heavy):
+    spec, rs = heavy
+    pose0, c, d = _centre_push(spec, phi=-np.pi / 2)
+    r = robots.push(rs, pose0, c, d, duration=2.0, object_present=False)
+    assert r.tip_error.max() < 1e-3  # within 1 mm from the start (0.2 mm measured)
+    assert np.median(r.tip_error) < 1e-4
+    np.testing.assert_allclose(r.pusher, r.target, atol=1e-3)
+
+
+@needs_models
+def test_short_push_slides_the_box_with_mu_m_g(heavy):
+    spec, rs = heavy
+    pose0, c, d = _centre_push(spec)
+    r = robots.push(rs, pose0, c, d, duration=1.0)
+    mu_m_g = spec.friction * spec.mass * 9.81
+    f = r.forces[3:]  # sliding, after the start-up
+    mag = np.linalg.norm(f, axis=1)
+    assert np.all(np.abs(mag - mu_m_g) < 0.25 * mu_m_g)
+    assert mag.mean() == pytest.approx(mu_m_g, rel=0.03)
+    assert np.all(f @ d > 0.95 * mag)  # pad on object: along the push
+    travel = (r.poses[-1, :2] - r.poses[0, :2]) @ d
+    assert travel == pytest.approx(0.025, abs=3e-3)
+    assert r.tip_error[40:].max() < 1e-3  # the arm follows the path under load
+    assert abs(r.poses[-1, 2] - pose0[2]) < np.deg2rad(1.0)
+
+
+@needs_models
+def test_cli_writes_valid_logs(tmp_path):
+    spec = tmp_path / "spec.json"
+    spec.write_text(json.dumps(HEAVY))
+    out = tmp_path / "logs"
+    assert main(["simulate", "--robot", "ur5e-panda", "--objects", str(spec), "--out", str(out),
+                 "--pushes", "1", "--duration", "1"]) == 0
+    inter = read_interaction(str(out / "heavy-0.h5"))
+    assert inter.steps == 10 and inter.images.shape == (10, 64, 64)
+    assert (inter.images > 0).mean() > 0.05  # the object is in view
+    assert inter.view_depth.shape[0] == 3 and len(inter.cloud) > 500
+    assert inter.mass == pytest.approx(2.0)
+    f = np.linalg.norm(inter.forces[3:], axis=1)
+    assert f.mean() == pytest.approx(0.3 * 2.0 * 9.81, rel=0.05)

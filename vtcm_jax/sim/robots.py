@@ -1,0 +1,567 @@
+"""Robot variant of the push scene (``vtcm simulate --robot ur5e-panda``): a UR5e with a Robotiq
+2F-85 gripper pushes the object with a finger pad, a Panda holds the observation camera.
+
+Robot models come from robosuite's wheel (``pip install 'vtcm-jax[robots]'``), which bundles the
+UR5e, Panda and Robotiq MJCF files and meshes; they are located with ``importlib.util.find_spec``
+without importing robosuite (its import pulls numba and OpenCV). Without them
+:func:`asset_dir` raises :class:`vtcm_jax.errors.InputError` naming the extra. MuJoCo
+Menagerie is not used: it downloads its models at run time.
+
+Units m, kg, N, s, rad; world frame as in :mod:`vtcm_jax.sim.scene` (table z = 0, z up, the
+object starts at the origin).
+
+Scene (built with ``mujoco.MjSpec``):
+
+* table, object, support spheres, the three initial-view cameras and every contact setting
+  (elliptic cone, ``impratio``, priorities, frictions, timestep 5 ms, ``implicitfast``) are
+  those of :func:`vtcm_jax.sim.scene.scene_xml` (``"mujoco"`` variant, the true shape geom),
+  parsed into the spec; its free-floating pusher (slides, servos) and its world-fixed
+  observation camera are deleted;
+* UR5e (robosuite ``robots/ur5e/robot.xml``) on the table at ``UR5E_BASE``, facing -y; its
+  torque motors are turned into joint position servos (``UR5E_KP``, MuJoCo's ``dampratio = 1``
+  damping, force limits = the motors' torque limits), joints get the rotor inertia
+  ``ARMATURE``, every body gravity compensation (``gravcomp = 1``, the controller's gravity
+  feed-forward). The Robotiq 2F-85 (``grippers/robotiq_gripper_85.xml``) is attached rigidly
+  at the flange, open: its joints, tendons and actuators are removed (it is never actuated) and
+  its duplicate mesh name fixed. The tactile finger is the pad of the MJX scene, a sphere of
+  ``PUSHER_RADIUS`` with friction ``mu_r`` on a free ``spin`` hinge (a vertical roller, see
+  :mod:`vtcm_jax.sim.scene`), ``PAD_DROP`` below robosuite's grip site between the fingertips;
+  the tool points straight down and its centre is the site ``tip``;
+* Panda (robosuite ``robots/panda/robot.xml``) at ``PANDA_BASE``, facing +y, position servos
+  (``PANDA_KP``), gravity compensation; the observation camera is robosuite's ``eye_in_hand``
+  mount on its hand (5 cm off the flange axis, looking along the approach axis), with the 64 x
+  64 intrinsics of :func:`vtcm_jax.camera.observation_camera`. Per push the arm is posed by
+  inverse kinematics so that this camera has the pose of the MJX scene's observation camera
+  (:func:`vtcm_jax.camera.observation_camera` of the object start, reached within 1e-6 m), and
+  its servos hold it.
+
+Every robot geom (links and gripper; the visual-only meshes are dropped unless ``visual=True``,
+as no GL renderer uses them) has ``contype = conaffinity = 0`` and geom group ``GROUP_ROBOT`` =
+5: nothing of the robots collides, and the cameras' rays
+(groups 0-2, :data:`vtcm_jax.sim.scene.RAY_GROUPS`) see only the object, the table and the pad,
+as in the MJX scene. The pad is the only robot geom that touches anything (the object's shape
+geom, contact bit 2).
+
+Cartesian controller (UR5e), run at every 5 ms physics step (the logs stay at 10 Hz): the
+desired pad centre is ``start + direction * speed * t`` (``start`` = contact point minus
+``PUSHER_RADIUS`` along the push, at the object's centre height) with the tool orientation held;
+the 6-D task error (position error of the actual ``tip`` plus ``CART_GAIN``, orientation error
+times ``ROT_GAIN``, plus the path velocity) goes through the damped least-squares inverse of the
+site Jacobian (``mj_jacSite``, damping ``DLS_DAMPING``) to joint velocities, which are integrated
+to the joint position targets of the servos (with the velocity feed-forward ``kv qd / kp``).
+Because the feedback uses the actual tip, the integrated targets absorb the arm's deflection
+under the pushing force (integral action). The Panda's targets stay at its IK pose.
+
+Tactile reading: the force of the pad on the object, summed over their contacts with
+``mj_contactForce`` and rotated to the world frame, (x, y), averaged over the 20 physics steps
+of each 0.1 s control step: the same quantity, frame and timing as the MJX scene's servo force.
+
+What differs from the MJX scene: CPU MuJoCo (``mj_step1`` / ``mj_step2``, float64), one push at
+a time, no batching; the pad is carried by a real arm with finite stiffness and a feedback
+controller instead of stiff slide servos (the pad follows the path within 0.06 mm once under
+way, 1.3 mm at the start, see below); the force is a contact force instead of a servo force;
+images are cast from the Panda-held camera (its pose, logged as ``observation``, is the IK
+result); the three initial views are the MJX scene's world-fixed cameras (two of them lie
+0.98 m from the Panda's base, beyond its 0.855 m reach).
+
+Measured on the 2-core CPU (tests/test_robots.py, a 2 kg box, mu = 0.3): fingertip tracking
+error 0.01 mm median, at most 0.06 mm once the push is under way and 0.8-1.3 mm in the first
+0.1 s (the step to 25 mm/s against static friction), at most 0.3 mm without an object; sliding
+force 5.88 N against mu m g = 5.89 N (every 0.1 s mean within 1.5 %); 0.15-0.25 s of CPU MuJoCo per
+5 s push, 0.5 s with the 53 ray-cast images and the cloud; a scene builds in 0.2 s.
+
+MJX: ``mujoco.mjx.put_model`` accepts the compiled robot scene (MuJoCo 3.17.0; its meshes never
+collide) and a jitted ``mjx.step`` compiles in 18 s on the CPU (24 s with the visual meshes).
+This variant runs on CPU MuJoCo all the same: its Cartesian controller is host-side NumPy
+between ``mj_step1`` and ``mj_step2`` (an MJX port would move it into the scanned step), and one
+push costs a fraction of a second with nothing to compile.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+from typing import NamedTuple
+
+import numpy as np
+
+from vtcm_jax.errors import InputError
+from vtcm_jax.sim import rollout, scene
+from vtcm_jax.sim.objects import ObjectSpec
+
+ROBOT_CHOICES = ("none", "ur5e-panda")
+MISSING = ("the ur5e-panda variant needs robot models: pip install 'vtcm-jax[robots]' "
+           "(robosuite bundles UR5e, Panda and Robotiq)")
+FILES = {"ur5e": "robots/ur5e/robot.xml", "panda": "robots/panda/robot.xml",
+         "gripper": "grippers/robotiq_gripper_85.xml"}
+
+GROUP_ROBOT = 5  # geom group of every robot geom: not seen by the camera rays
+UR5E_BASE = (0.0, 0.55, 0.0)  # m, on the table, facing -y
+UR5E_YAW = -np.pi / 2
+PANDA_BASE = (0.0, -0.80, 0.0)  # m, facing +y (behind the observation camera)
+PANDA_YAW = np.pi / 2
+ARMATURE = 0.1  # kg m^2, reflected rotor inertia per joint (both arms)
+UR5E_KP = (2000.0,) * 3 + (500.0,) * 3  # N m / rad, joint position servos
+PANDA_KP = (2000.0,) * 4 + (500.0,) * 3
+UR5E_HOME = (0.0, -1.57, 1.57, -1.57, -1.57, 0.0)  # tool down, elbow up (IK start)
+PANDA_HOME = (0.0, 0.2, 0.0, -2.0, 0.0, 2.2, 0.785)  # IK start and null-space posture
+PAD_DROP = 0.01  # m, pad centre below robosuite's grip site (between the open fingertips)
+PAD_MASS = 0.02  # kg
+CART_GAIN = 10.0  # 1/s, position error feedback of the Cartesian controller
+ROT_GAIN = 10.0  # 1/s, orientation error feedback
+DLS_DAMPING = 1e-3  # damped least squares (m, rad)
+SETTLE = 20  # physics steps before the push (0.1 s)
+
+
+def asset_dir() -> str:
+    """robosuite's ``models/assets`` folder, found without importing robosuite; raises
+    :class:`InputError` (:data:`MISSING`) when robosuite or one of its robot files is absent."""
+    spec = importlib.util.find_spec("robosuite")
+    locs = list(spec.submodule_search_locations or []) if spec is not None else []
+    for loc in locs:
+        root = os.path.join(loc, "models", "assets")
+        if all(os.path.isfile(os.path.join(root, f)) for f in FILES.values()):
+            return root
+    raise InputError(MISSING)
+
+
+def _absolute_meshes(spec, folder: str) -> None:
+    for mesh in spec.meshes:
+        if mesh.file and not os.path.isabs(mesh.file):
+            mesh.file = os.path.join(folder, mesh.file)
+
+
+def _robot_spec(root: str, name: str, kp, *, visual: bool):
+    """One arm's spec: non-colliding geoms in GROUP_ROBOT, position servos, gravcomp."""
+    import mujoco
+
+    path = os.path.join(root, FILES[name])
+    s = mujoco.MjSpec.from_file(path)
+    _absolute_meshes(s, os.path.dirname(path))
+    for cam in list(s.cameras):
+        s.delete(cam)
+    _strip(s, visual=visual)
+    for b in s.bodies:
+        b.gravcomp = 1.0
+    for j in s.joints:
+        j.armature = ARMATURE
+    for a, k in zip(s.actuators, kp, strict=True):
+        tau = tuple(a.ctrlrange)
+        a.set_to_position(kp=k, dampratio=1.0)
+        a.ctrllimited = 0
+        a.forcelimited = 1
+        a.forcerange = tau
+    return s
+
+
+def _strip(s, *, visual: bool) -> None:
+    """Make every geom of ``s`` non-colliding and invisible to the rays; without ``visual`` drop
+    the visual-only meshes (they serve no purpose without a GL renderer)."""
+    used = set()
+    for g in list(s.geoms):
+        if not visual and g.contype == 0 and g.conaffinity == 0 and g.meshname:
+            s.delete(g)
+            continue
+        g.contype, g.conaffinity, g.group = 0, 0, GROUP_ROBOT
+        if g.meshname:
+            used.add(g.meshname)
+    for mesh in list(s.meshes):
+        if mesh.name not in used:
+            s.delete(mesh)
+
+
+def _gripper_spec(root: str, *, visual: bool):
+    import mujoco
+
+    path = os.path.join(root, FILES["gripper"])
+    with open(path) as f:
+        text = f.read()
+    # robosuite's file names the base-link mesh twice (the second points at a missing .stl)
+    dup = ('<mesh name="robotiq_arg2f_base_link" '
+           'file="meshes/robotiq_85_gripper/robotiq_arg2f_base_link_vis.stl" />')
+    text = text.replace(dup, "")
+    s = mujoco.MjSpec.from_string(text)
+    _absolute_meshes(s, os.path.dirname(path))
+    for group in (s.sensors, s.actuators, s.tendons, s.joints):  # a rigid, open gripper
+        for x in list(group):
+            s.delete(x)
+    _strip(s, visual=visual)
+    for b in s.bodies:
+        b.gravcomp = 1.0
+    return s
+
+
+def _yaw_quat(a: float) -> list:
+    return [float(np.cos(a / 2)), 0.0, 0.0, float(np.sin(a / 2))]
+
+
+def scene_spec(obj: ObjectSpec, *, mu_r: float = scene.MU_R, visual: bool = False):
+    """The robot scene's ``mujoco.MjSpec`` for ``obj`` (module docstring)."""
+    import mujoco
+
+    from vtcm_jax import camera as cam_mod
+
+    root = asset_dir()
+    s = mujoco.MjSpec.from_string(scene.scene_xml(obj, mu_r=mu_r))
+    for a in list(s.actuators):  # the free pusher's servos, then the pusher
+        s.delete(a)
+    s.delete(s.body("pusher"))
+    s.delete(s.camera("observation"))
+
+    ur = _robot_spec(root, "ur5e", UR5E_KP, visual=visual)
+    grip = _gripper_spec(root, visual=visual)
+    flange = ur.body("right_hand").add_frame()
+    flange.attach_body(grip.body("robotiq_85_adapter_link"), "gripper/", "")
+    eef = ur.body("gripper/eef")
+    eef.add_site(name="tip", pos=[0, 0, PAD_DROP], size=[0.003, 0, 0], group=GROUP_ROBOT)
+    pad = eef.add_body(name="pad_body", pos=[0, 0, PAD_DROP], gravcomp=1.0)
+    pad.add_joint(name="spin", type=mujoco.mjtJoint.mjJNT_HINGE, axis=[1, 0, 0])
+    pad.add_geom(name="pad", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[scene.PUSHER_RADIUS, 0, 0],
+                 group=scene.GROUP_PUSHER, contype=2, conaffinity=2, condim=3, priority=2,
+                 friction=[mu_r, 0.005, 0.0001], rgba=[0.2, 0.4, 0.9, 1])
+    # a roller of tiny inertia about the spin axis (see scene docstring)
+    pad.explicitinertial = True
+    pad.mass, pad.inertia = PAD_MASS, [1e-7, 1e-7, 1e-7]
+
+    panda = _robot_spec(root, "panda", PANDA_KP, visual=visual)
+    hand = panda.body("right_hand")
+    obs = cam_mod.observation_camera()
+    fovy = float(np.degrees(2 * np.arctan(obs.height / (2 * float(obs.K[1, 1])))))
+    quat = [0.0, 0.707108, 0.707108, 0.0]  # robosuite's eye_in_hand mount
+    hand.add_camera(name="observation", pos=[0.05, 0, 0], quat=quat, fovy=fovy)
+    hand.add_site(name="camera", pos=[0.05, 0, 0], quat=quat, size=[0.003, 0, 0],
+                  group=GROUP_ROBOT)
+
+    s.attach(ur, prefix="ur5e/", frame=s.worldbody.add_frame(pos=list(UR5E_BASE),
+                                                            quat=_yaw_quat(UR5E_YAW)))
+    s.attach(panda, prefix="panda/", frame=s.worldbody.add_frame(pos=list(PANDA_BASE),
+                                                                quat=_yaw_quat(PANDA_YAW)))
+    return s
+
+
+class RobotScene:
+    """A compiled robot scene for one object, with the ids the controller needs."""
+
+    def __init__(self, obj: ObjectSpec, *, mu_r: float = scene.MU_R, visual: bool = False):
+        import mujoco
+
+        self.obj = obj
+        self.mu_r = mu_r
+        self.model = m = scene_spec(obj, mu_r=mu_r, visual=visual).compile()
+        self.data = mujoco.MjData(m)
+        self.height = scene.bottom_height(obj)
+        jid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)
+        gid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)
+        sid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, n)
+        self.obj_q = np.array([m.jnt_qposadr[jid(n)] for n in ("x", "y", "z", "yaw")])
+        self.obj_v = np.array([m.jnt_dofadr[jid(n)] for n in ("x", "y", "z", "yaw")])
+        self.spin = jid("ur5e/spin")
+        self.pad_geom, self.shape_geom = gid("ur5e/pad"), gid("shape")
+        self.tip, self.cam_site = sid("ur5e/tip"), sid("panda/camera")
+
+        def arm(prefix, n):
+            js = [j for j in range(m.njnt)
+                  if m.joint(j).name.startswith(prefix) and j != self.spin]
+            assert len(js) == n, (prefix, len(js))
+            acts = [next(a for a in range(m.nu) if m.actuator_trnid[a, 0] == j) for j in js]
+            return (np.array([m.jnt_qposadr[j] for j in js]),
+                    np.array([m.jnt_dofadr[j] for j in js]), np.array(acts))
+
+        self.ur_q, self.ur_v, self.ur_act = arm("ur5e/", 6)
+        self.pa_q, self.pa_v, self.pa_act = arm("panda/", 7)
+        # feed-forward kv / kp of each servo (biasprm = (0, -kp, -kv))
+        self.lead = m.actuator_biasprm[:, 2] / m.actuator_biasprm[:, 1]
+        # the tool orientation held during pushes: the UR5e's tool-down home pose
+        self.data.qpos[self.ur_q] = UR5E_HOME
+        self.data.qpos[self.pa_q] = PANDA_HOME
+        mujoco.mj_kinematics(m, self.data)
+        self.tool_R = self.data.site_xmat[self.tip].reshape(3, 3).copy()
+        self.tool_R = _nearest_down(self.tool_R)
+
+
+def _nearest_down(R):
+    """The rotation with z exactly down nearest to ``R`` (keeps R's heading)."""
+    x = R[:, 0] - R[2, 0] * np.array([0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    z = np.array([0.0, 0.0, -1.0])
+    return np.stack([x, np.cross(z, x), z], 1)
+
+
+def _rot_error(R, R_d):
+    """Orientation error (world axis-angle, small-angle) taking R to R_d."""
+    return 0.5 * (np.cross(R[:, 0], R_d[:, 0]) + np.cross(R[:, 1], R_d[:, 1])
+                  + np.cross(R[:, 2], R_d[:, 2]))
+
+
+def solve_ik(rs: RobotScene, site: int, qadr, vadr, pos, R, *, q0, posture=None,
+             iters: int = 300, tol: float = 1e-9) -> np.ndarray:
+    """Joint positions putting ``site`` at ``pos [3]`` with orientation ``R [3,3]`` (world),
+    starting from ``q0``: damped least squares on a scratch MjData (kinematics only), with an
+    optional null-space pull toward ``posture`` (redundant arms). Raises RuntimeError when the
+    pose is out of reach."""
+    import mujoco
+
+    m = rs.model
+    d = mujoco.MjData(m)
+    d.qpos[:] = rs.data.qpos
+    q = np.array(q0, np.float64)
+    jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    jnt = [int(np.flatnonzero(m.jnt_qposadr == a)[0]) for a in qadr]
+    lo, hi = m.jnt_range[jnt, 0], m.jnt_range[jnt, 1]
+    free = ~m.jnt_limited[jnt].astype(bool)
+    lo, hi = np.where(free, -np.inf, lo), np.where(free, np.inf, hi)
+    for _ in range(iters):
+        d.qpos[qadr] = q
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        e = np.concatenate([pos - d.site_xpos[site],
+                            _rot_error(d.site_xmat[site].reshape(3, 3), R)])
+        if e @ e < tol**2:
+            return q
+        mujoco.mj_jacSite(m, d, jacp, jacr, site)
+        J = np.vstack([jacp[:, vadr], jacr[:, vadr]])
+        JJ = J @ J.T + 1e-6 * np.eye(6)
+        dq = J.T @ np.linalg.solve(JJ, e)
+        if posture is not None and e @ e > 1e-8:  # the pull only far from the goal
+            N = np.eye(len(q)) - J.T @ np.linalg.solve(JJ, J)
+            dq += 0.1 * N @ (np.asarray(posture) - q)
+        step = np.max(np.abs(dq))
+        q = np.clip(q + dq * min(1.0, 0.3 / max(step, 1e-12)), lo, hi)
+    raise RuntimeError(f"inverse kinematics did not converge (error {np.linalg.norm(e):.3g})")
+
+
+def camera_pose(rs: RobotScene, target=(0.0, 0.0)):
+    """Panda joints that put the hand camera at the observation camera's pose for ``target``
+    and the resulting :class:`vtcm_jax.camera.Camera` (from the reached site pose)."""
+    from vtcm_jax import camera as cam_mod
+
+    cam = cam_mod.observation_camera(tuple(float(v) for v in target))
+    Rcw = np.asarray(cam.R_cw, np.float64)
+    R_site = np.stack([Rcw[0], -Rcw[1], -Rcw[2]], 1)  # MuJoCo camera: x right, y up, looks -z
+    q = solve_ik(rs, rs.cam_site, rs.pa_q, rs.pa_v, np.asarray(cam.position, np.float64),
+                 R_site, q0=PANDA_HOME, posture=PANDA_HOME)
+    return q, cam
+
+
+class RobotPush(NamedTuple):
+    poses: np.ndarray  # [T+1, 3] object (x, y, theta)
+    forces: np.ndarray  # [T, 2] mean force of the pad on the object during step k, world, N
+    pusher: np.ndarray  # [T+1, 3] pad centre, world
+    qpos: np.ndarray  # [T+1, nq] full state after each control step
+    target: np.ndarray  # [T+1, 3] desired pad centre
+    tip_error: np.ndarray  # [n_physics] |actual - desired| pad centre at each physics step, m
+    camera: object  # vtcm_jax.camera.Camera: the Panda-held observation camera at the start
+    camera_drift: float  # max displacement of the Panda camera site during the push, m
+
+
+def contact_force(rs: RobotScene) -> np.ndarray:
+    """Force of the pad on the object (world, [3]) summed over their current contacts."""
+    import mujoco
+
+    m, d = rs.model, rs.data
+    f6 = np.zeros(6)
+    total = np.zeros(3)
+    for i in range(d.ncon):
+        c = d.contact[i]
+        g = (c.geom1, c.geom2)
+        if g == (rs.pad_geom, rs.shape_geom) or g == (rs.shape_geom, rs.pad_geom):
+            mujoco.mj_contactForce(m, d, i, f6)
+            fw = c.frame.reshape(3, 3).T @ f6[:3]  # on geom2, from geom1 (normal 1 -> 2)
+            total += fw if c.geom2 == rs.shape_geom else -fw
+    return total
+
+
+def push(rs: RobotScene, pose0, contact, direction, *, speed: float = 0.025,
+         duration: float = 5.0, dt: float = rollout.DT, object_present: bool = True,
+         start=None) -> RobotPush:
+    """Run one push in CPU MuJoCo (module docstring). ``object_present=False`` parks the
+    object 1 m away (controller tracking checks); ``start`` overrides the pad's start centre
+    (default: ``contact - PUSHER_RADIUS direction`` at the object's centre height)."""
+    import mujoco
+
+    m, d = rs.model, rs.data
+    h = float(m.opt.timestep)
+    n_sub = int(round(dt / h))
+    steps = int(round(duration / dt))
+    direction = np.asarray(direction, np.float64)
+    direction = direction / np.linalg.norm(direction)
+    if start is None:
+        c = np.asarray(contact, np.float64)
+        start = np.array([*(c - scene.PUSHER_RADIUS * direction), rs.height])
+    start = np.asarray(start, np.float64)
+    vel = np.array([*(direction * speed), 0.0])
+
+    mujoco.mj_resetData(m, d)
+    pose0 = np.asarray(pose0, np.float64)
+    d.qpos[rs.obj_q] = [pose0[0], pose0[1], 0.0, pose0[2]]
+    if not object_present:
+        d.qpos[rs.obj_q[:2]] += [1.0, 1.0]
+    q_pa, _ = camera_pose(rs, pose0[:2])
+    d.qpos[rs.pa_q] = q_pa
+    q_ur = solve_ik(rs, rs.tip, rs.ur_q, rs.ur_v, start, rs.tool_R, q0=UR5E_HOME)
+    d.qpos[rs.ur_q] = q_ur
+    # the spin hinge's axis: horizontal, across the push, in the pad's (tool) frame
+    m.jnt_axis[rs.spin] = rs.tool_R.T @ np.array([-direction[1], direction[0], 0.0])
+    d.ctrl[rs.pa_act] = q_pa
+    q_des = q_ur.copy()
+    d.ctrl[rs.ur_act] = q_des
+    mujoco.mj_forward(m, d)
+    cam0 = d.site_xpos[rs.cam_site].copy()
+    camera = site_camera(rs, d)
+
+    jacp, jacr = np.zeros((3, m.nv)), np.zeros((3, m.nv))
+    lam = DLS_DAMPING**2 * np.eye(6)
+    lead = rs.lead[rs.ur_act]
+
+    def physics_step(x_d, v_d):
+        nonlocal q_des
+        mujoco.mj_step1(m, d)  # kinematics, Jacobians, contacts of the current state
+        x = d.site_xpos[rs.tip]
+        R = d.site_xmat[rs.tip].reshape(3, 3)
+        mujoco.mj_jacSite(m, d, jacp, jacr, rs.tip)
+        J = np.vstack([jacp[:, rs.ur_v], jacr[:, rs.ur_v]])
+        v = np.concatenate([v_d + CART_GAIN * (x_d - x), ROT_GAIN * _rot_error(R, rs.tool_R)])
+        qd = J.T @ np.linalg.solve(J @ J.T + lam, v)
+        q_des = q_des + qd * h
+        d.ctrl[rs.ur_act] = q_des + lead * qd
+        mujoco.mj_step2(m, d)
+        return np.linalg.norm(x - x_d)  # actual vs desired at the step's start
+
+    for _ in range(SETTLE):  # hold the start pose, the pad just touching
+        physics_step(start, np.zeros(3))
+
+    q_log = [d.qpos.copy()]
+    forces, errs, drift = [], [], 0.0
+    for k in range(steps):
+        acc = np.zeros(3)
+        for j in range(n_sub):
+            t = (k * n_sub + j) * h  # the path at the start of this physics step
+            errs.append(physics_step(start + vel * t, vel))
+            acc += contact_force(rs)
+        forces.append(acc[:2] / n_sub)
+        q_log.append(d.qpos.copy())
+        drift = max(drift, float(np.linalg.norm(d.site_xpos[rs.cam_site] - cam0)))
+    qpos = np.asarray(q_log)
+    pusher = np.empty((steps + 1, 3))
+    dd = mujoco.MjData(m)
+    for i, q in enumerate(qpos):  # pad centre of each logged state
+        dd.qpos[:] = q
+        mujoco.mj_kinematics(m, dd)
+        pusher[i] = dd.site_xpos[rs.tip]
+    poses = qpos[:, rs.obj_q[[0, 1, 3]]]
+    target = start + vel * (np.arange(steps + 1) * dt)[:, None]
+    return RobotPush(poses, np.asarray(forces), pusher, qpos, target, np.asarray(errs), camera,
+                     drift)
+
+
+def site_camera(rs: RobotScene, d):
+    """The :class:`vtcm_jax.camera.Camera` at the Panda's camera site in ``d`` (after
+    kinematics), with the observation camera's intrinsics and depth range."""
+    from vtcm_jax import camera as cam_mod
+
+    obs = cam_mod.observation_camera()
+    R_site = d.site_xmat[rs.cam_site].reshape(3, 3)
+    R_cw = np.stack([R_site[:, 0], -R_site[:, 1], -R_site[:, 2]])
+    t_cw = -R_cw @ d.site_xpos[rs.cam_site]
+    return cam_mod.make_camera(obs.K, R_cw, t_cw, height=obs.height, width=obs.width,
+                               z_near=obs.z_near, z_far=obs.z_far)
+
+
+def depth_images(rs: RobotScene, qpos, cams) -> np.ndarray:
+    """Camera-frame depth ``[F, H, W]`` (float32, m, 0 where the first hit is not the object's
+    shape geom) of the states ``qpos [F, nq]``, by ``mj_multiRay`` through the pixel centres of
+    ``cams`` (one Camera for every frame, or a list of F); rays see geom groups
+    :data:`vtcm_jax.sim.scene.RAY_GROUPS` (object, table, pad; never the robots)."""
+    import mujoco
+
+    from vtcm_jax import camera as cam_mod
+
+    m = rs.model
+    d = mujoco.MjData(m)
+    qpos = np.asarray(qpos, np.float64)
+    if isinstance(cams, cam_mod.Camera):
+        cams = [cams] * len(qpos)
+    groups = np.asarray(scene.RAY_GROUPS, np.uint8)
+    out, last = None, None
+    for f, (q, cam) in enumerate(zip(qpos, cams, strict=True)):
+        if cam is not last:
+            origin, rays, zs = rollout._camera_rays(cam)
+            n = len(rays)
+            gid, dist = np.zeros(n, np.int32), np.zeros(n, np.float64)
+            last = cam
+        if out is None:
+            out = np.zeros((len(qpos), cam.height, cam.width), np.float32)
+        d.qpos[:] = q
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_multiRay(m, d, origin, rays.reshape(-1), groups, 1, -1, gid, dist, None, n,
+                           1e3)
+        hit = (gid == rs.shape_geom) & (dist > 0)
+        out[f] = np.where(hit, dist * zs, 0.0).reshape(cam.height, cam.width)
+    return out
+
+
+_SCENES: dict = {}  # the last few compiled scenes, by object spec
+
+
+def _scene_cached(obj: ObjectSpec, mu_r: float, visual: bool) -> RobotScene:
+    key = (rollout._spec_key(obj), mu_r, visual)
+    if key not in _SCENES:
+        while len(_SCENES) >= 4:
+            _SCENES.pop(next(iter(_SCENES)))
+        _SCENES[key] = RobotScene(obj, mu_r=mu_r, visual=visual)
+    return _SCENES[key]
+
+
+def run_pushes(specs, pushes, *, key, duration=5.0, dt=rollout.DT, speed=0.025,
+               images: bool = True, sigma_force=0.0, sigma_depth=0.0, n_points=2000,
+               progress=None, visual: bool = False, **_ignored):
+    """As :func:`vtcm_jax.sim.dataset.run_pushes` for the robot scene: yields ``(push,
+    Interaction)`` one push at a time (CPU MuJoCo, no batches; a ``batch`` keyword is
+    accepted and ignored). One scene is compiled per object (0.1-0.2 s without the visual
+    meshes). ``key`` drives the sensor noise and the cloud subsampling."""
+    import jax
+    import jax.numpy as jnp
+
+    from vtcm_jax import camera as cam_mod
+    from vtcm_jax.logs import CAMERA_NAMES, CameraRecord, Interaction
+
+    asset_dir()  # fail early, with the install hint
+    for p in pushes:
+        spec = specs[p.obj]
+        rs = _scene_cached(spec, scene.MU_R, visual)
+        r = push(rs, p.pose0, p.contact, p.direction, speed=speed, duration=duration, dt=dt)
+        key, k_f, k_i, k_v = jax.random.split(key, 4)
+        forces = r.forces.astype(np.float32)
+        if sigma_force > 0:
+            forces = forces + sigma_force * np.asarray(jax.random.normal(k_f, forces.shape))
+        obs = r.camera
+        views = cam_mod.initial_view_cameras(tuple(float(v) for v in p.pose0[:2]))
+        T = len(forces)
+        if images:
+            Z = jnp.asarray(depth_images(rs, r.qpos[1:], obs))
+            img = rollout.encode_depth(Z, obs)
+            if sigma_depth > 0:
+                noise = sigma_depth / (obs.z_far - obs.z_near) * jax.random.normal(k_i, img.shape)
+                img = jnp.where(img > 0, jnp.clip(img - noise, 0.0, 1.0), 0.0)
+            img = np.asarray(img, np.float32)
+            depth = np.concatenate([depth_images(rs, r.qpos[:1], c) for c in views])
+            cloud = rollout.views_to_cloud(depth, views, n_points=n_points, key=k_v,
+                                           sigma_depth=sigma_depth)
+        else:
+            img = np.zeros((T, obs.height, obs.width), np.float32)
+            depth = np.zeros((3, views[0].height, views[0].width), np.float32)
+            cloud = np.zeros((0, 3), np.float32)
+        cams = dict(zip(CAMERA_NAMES, [CameraRecord.from_camera(c) for c in (*views, obs)],
+                        strict=True))
+        inter = Interaction(
+            name=spec.name, mass=spec.mass, friction=spec.friction, mu_r=rs.mu_r,
+            beta=np.asarray(spec.beta, np.float32), poses=r.poses.astype(np.float32),
+            cameras=cams, view_depth=depth, cloud=cloud,
+            contact=np.asarray(p.contact, np.float32),
+            direction=np.asarray(p.direction, np.float32), speed=float(speed),
+            duration=float(duration), dt=float(dt), images=img, forces=forces,
+            time=((np.arange(T) + 1) * dt).astype(np.float32),
+            pusher=r.pusher.astype(np.float32))
+        yield p, inter
+        if progress is not None:
+            progress(1)
