@@ -23,6 +23,12 @@ Pushes: the object starts at the table centre with a seeded random yaw; each pus
 footprint boundary and is aimed at (or within 15 deg of) the centre; speed 0.025 m/s, 5 s, force
 and images every 0.1 s. Objects of one type share a compiled program; the first batch of each
 type compiles (minutes on a CPU).
+
+--robot ur5e-panda: the same pushes by a UR5e with a Robotiq 2F-85 gripper (Cartesian
+controller, finger pad contact force) and a Panda holding the observation camera, in CPU MuJoCo,
+one push at a time (under a second per 5 s push on a CPU, nothing to compile;
+vtcm_jax.sim.robots).
+Needs the robot models of robosuite: pip install 'vtcm-jax[robots]'.
 """
 
 
@@ -40,6 +46,9 @@ def register(subparsers) -> None:
                    help="std of Gaussian force noise, N (default 0)")
     p.add_argument("--depth-noise", type=float, default=0.0, metavar="M",
                    help="std of Gaussian depth noise, m (default 0)")
+    p.add_argument("--robot", choices=("none", "ur5e-panda"), default="none",
+                   help="none: the MJX finger-pad scene (default); ur5e-panda: robot arms "
+                        "from robosuite's models, CPU MuJoCo")
     p.set_defaults(func=run)
 
 
@@ -56,6 +65,11 @@ def run(args) -> int:
     if os.path.exists(args.out) and not os.path.isdir(args.out):
         raise InputError(f"--out: {args.out} exists and is not a folder")
 
+    robot = getattr(args, "robot", "none")
+    if robot == "ur5e-panda":
+        from vtcm_jax.sim import robots
+
+        robots.asset_dir()  # InputError with the install hint when the models are absent
     from vtcm_jax.sim.objects import load_objects
 
     specs = load_objects(args.objects)
@@ -64,6 +78,9 @@ def run(args) -> int:
 
     from vtcm_jax.logs import write_interaction
     from vtcm_jax.sim.dataset import choose_pushes, run_pushes
+
+    if robot == "ur5e-panda":
+        run_pushes = robots.run_pushes  # noqa: F811  (same arguments; batch is ignored)
 
     os.makedirs(args.out, exist_ok=True)
     pushes = choose_pushes(specs, args.pushes, seed=args.seed)
