@@ -4,6 +4,7 @@ The boxes of paper30 (every object shares one compiled program; sizes and masses
 batch elements cycle through the boxes and push through the centre.
 
     python benchmarks/bench_sim.py [--sizes 1,30,1000] [--duration 5] [--no-images] [--quick]
+                                   [--repeats 3]
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ def main(argv=None):
     ap.add_argument("--duration", type=float, default=5.0, help="push duration, s")
     ap.add_argument("--no-images", action="store_true", help="physics only")
     ap.add_argument("--quick", action="store_true", help="sizes 1,4 and 1 s pushes")
+    ap.add_argument("--repeats", type=int, default=3, help="timed runs after the warm-up")
     a = ap.parse_args(argv)
     sizes = [1, 4] if a.quick else [int(s) for s in a.sizes.split(",")]
     duration = 1.0 if a.quick else a.duration
@@ -49,7 +51,7 @@ def main(argv=None):
                                jnp.full((B,), 0.025, jnp.float32))
         phys = lambda stacked, heights, pb: rollout._push_batch(group, stacked, heights, pb,
                                                                 steps=steps, n_sub=n_sub)
-        c_s, r_s = bench.time_jax(phys, group.stacked, group.height, pb, repeats=3)
+        c_s, r_s = bench.time_jax(phys, group.stacked, group.height, pb, repeats=a.repeats)
         row = dict(batch=B, duration_s=duration, physics_steps=steps * n_sub,
                    compile_s=c_s, run_s=r_s, pushes_per_s=B / r_s)
         if not a.no_images:
@@ -57,7 +59,8 @@ def main(argv=None):
             cams = rollout.stack_cameras([camera.observation_camera()] * B)
             img = lambda stacked, obj, q, cams: rollout._observations(group, stacked, obj, q,
                                                                       cams)
-            ci, ri = bench.time_jax(img, group.stacked, pb.obj, res.qpos[:, 1:], cams, repeats=3)
+            ci, ri = bench.time_jax(img, group.stacked, pb.obj, res.qpos[:, 1:], cams,
+                                    repeats=a.repeats)
             row.update(images_compile_s=ci, images_run_s=ri,
                        pushes_per_s_with_images=B / (r_s + ri))
         bench.record(**row)

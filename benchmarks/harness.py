@@ -97,10 +97,14 @@ class Bench:
         return statistics.median(ts)
 
     def record(self, **row):
+        """Add a row; with ``BENCH_AUTOSAVE=1`` in the environment the JSON is rewritten after
+        every row, so a run cut short by a time limit keeps what it measured."""
         self.rows.append(row)
         print("  " + ", ".join(f"{k}={_fmt(v)}" for k, v in row.items()), flush=True)
+        if os.environ.get("BENCH_AUTOSAVE") == "1":
+            self.save(quiet=True)
 
-    def save(self, suffix: str | None = None) -> str:
+    def save(self, suffix: str | None = None, *, quiet: bool = False) -> str:
         os.makedirs(RESULTS, exist_ok=True)
         tag = suffix or self.env["backend"]
         path = os.path.join(RESULTS, f"{self.name}-{tag}.json")
@@ -108,7 +112,8 @@ class Bench:
         with open(tmp, "w") as f:
             json.dump({"name": self.name, "env": self.env, "rows": self.rows}, f, indent=1)
         os.replace(tmp, path)
-        print(f"  -> {path}")
+        if not quiet:
+            print(f"  -> {path}")
         return path
 
 

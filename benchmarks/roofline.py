@@ -32,7 +32,7 @@ PIX = 64 * 64 + 1  # image bins of the hard renderer (4,096 pixels + the dump sl
 DZ = 64 * 64 + 2  # observation dimension (image + force)
 
 
-def kernel_render(b, gpu):
+def kernel_render(b, size, gpu):
     """Hard z-buffer render + Gaussian log-likelihood of C sigma points per interaction.
 
     Per render: N scatter-max updates; bytes: the image written by the scatter and read back by
@@ -42,10 +42,10 @@ def kernel_render(b, gpu):
 
     from vtcm_jax import camera, observation, push
 
-    B, C, N = (1000, 100, 2048) if gpu else (10, 100, 2048)
+    B, C, N = size
     args = make_inputs(B, C, N, key=jax.random.PRNGKey(0))
     fn = make_fn(camera.observation_camera(), push.make_params(BETA),
-                 observation.noise_diag(0.1, 0.5), mode="hard", chunk=100 if gpu else 1)
+                 observation.noise_diag(0.1, 0.5), mode="hard", chunk=min(100 if gpu else 1, B))
     c_s, r_s = b.time_jax(fn, *args, repeats=3)
     renders = B * C
     return dict(kernel="render+loglik", size=f"B={B} C={C} N={N}", compile_s=c_s, run_s=r_s,
@@ -54,7 +54,7 @@ def kernel_render(b, gpu):
                 updates=renders * N)
 
 
-def kernel_filter(b, gpu):
+def kernel_filter(b, size, gpu):
     """The dual filter (estimator.estimate_batch): B interactions x T steps, C sigma points.
 
     Per interaction-step: 7 renders (the UKF's sigma points; the Liu-West weights use the force
@@ -65,7 +65,7 @@ def kernel_filter(b, gpu):
     from vtcm_jax import filter as F
     from vtcm_jax import synthetic as S
 
-    B, T, C, N = (1000, 50, 100, 2048) if gpu else (4, 20, 100, 2048)
+    B, T, C, N = size
     model, obs, truth = S.make_interactions(jax.random.PRNGKey(1), B, steps=T, n_points=N)
     prior = S.priors(truth.poses[:, 0], jnp.full(B, 0.5), jnp.full(B, 0.0625))
     keys = jax.random.split(jax.random.PRNGKey(0), B)
@@ -78,7 +78,7 @@ def kernel_filter(b, gpu):
                 bytes=steps * (7 * 2 * F32 * PIX + F32 * DZ), updates=steps * 7 * N)
 
 
-def kernel_shape(b, gpu):
+def kernel_shape(b, size, gpu):
     """Batched EMS fit (shape.fit_superquadrics) of B clouds padded to P points.
 
     Lower bound on traffic: every EM iteration passes over the cloud 9 times (E-step posterior,
@@ -91,7 +91,7 @@ def kernel_shape(b, gpu):
     from vtcm_jax import shape
     from vtcm_jax import synthetic as S
 
-    B, P = (1024, 2048) if gpu else (8, 2048)
+    B, P = size
     model, _, _ = S.make_interactions(jax.random.PRNGKey(2), B, steps=1, n_points=P)
     pts, mask = model.cloud, jnp.ones((B, P), bool)
     fit = shape.batched_fitter()
@@ -102,7 +102,7 @@ def kernel_shape(b, gpu):
                 bytes=2 * iters * B * P * (9 * 16 + 3 * 2 * 44), updates=0)
 
 
-def kernel_cmgp(b, gpu, queries=None):
+def kernel_cmgp(b, size, gpu):
     """CM-GP predict (cmgp._predict) at Q query shapes, 64-row buffers.
 
     Bytes: the buffers read once (X 64 x 5, y, mask, standardisation: about 1.6 kB), the
@@ -113,7 +113,7 @@ def kernel_cmgp(b, gpu, queries=None):
 
     from vtcm_jax import cmgp
 
-    Q = queries or (65536 if gpu else 4096)
+    (Q,) = size
     X, y = _data(64, seed=64)
     m = cmgp.refit(_padded(X, y))
     Xq = jnp.asarray(_data(Q, seed=99)[0], jnp.float32)
@@ -124,7 +124,7 @@ def kernel_cmgp(b, gpu, queries=None):
                 updates=0)
 
 
-def kernel_push(b, gpu):
+def kernel_push(b, size, gpu):
     """Analytic push steps (bench_push.make_fn): B poses rolled T steps in a scan.
 
     Per element-step: pose read and written (2 * 12 B), mass read (4 B), force written (8 B):
@@ -133,7 +133,7 @@ def kernel_push(b, gpu):
 
     from vtcm_jax import push
 
-    B, T = (100000, 50) if gpu else (10000, 50)
+    B, T = size
     k1, k2 = jax.random.split(jax.random.PRNGKey(3))
     poses = jax.random.normal(k1, (B, 3)) * jnp.array([0.002, 0.002, 0.05])
     masses = jax.random.uniform(k2, (B,), minval=0.1, maxval=1.0)
@@ -144,8 +144,8 @@ def kernel_push(b, gpu):
                 items_per_s=B * T / r_s, item="steps", bytes=B * T * 36, updates=0)
 
 
-def kernel_mjx(b, gpu):
-    """MJX physics steps of the paper30 boxes (rollout._push_batch), 1 s pushes.
+def kernel_mjx(b, size, gpu):
+    """MJX physics steps of the paper30 boxes (rollout._push_batch), pushes of ``steps`` 0.1 s.
 
     Lower bound per physics step and environment: the mjx.Data state read and written once
     (2 * its bytes; contacts and constraint rows included); the model is shared per object."""
@@ -157,8 +157,7 @@ def kernel_mjx(b, gpu):
 
     specs = [s for s in paper30() if s.geom == "box"]
     group = rollout.make_group(specs)
-    B = 1000 if gpu else 8
-    steps = 10
+    B, steps = size
     n_sub = int(round(rollout.DT / float(group.mjm.opt.timestep)))
     obj = np.arange(B) % len(specs)
     cd = [boundary_push(specs[i], np.zeros(3), -np.pi / 2) for i in obj]
@@ -171,13 +170,21 @@ def kernel_mjx(b, gpu):
     d = mjx.make_data(group.model(group.take(0)))
     nbytes = sum(x.nbytes for x in jax.tree.leaves(d) if hasattr(x, "nbytes"))
     phys = B * (10 + steps * n_sub)  # 10 settling steps (push_one's default)
-    return dict(kernel="MJX physics step", size=f"B={B} steps={steps * n_sub}",
+    return dict(kernel="MJX physics step", size=f"B={B} physics steps={10 + steps * n_sub}",
                 compile_s=c_s, run_s=r_s, items_per_s=phys / r_s, item="physics steps",
                 bytes=phys * 2 * nbytes, updates=0, data_bytes=nbytes)
 
 
 KERNELS = {"render": kernel_render, "filter": kernel_filter, "shape": kernel_shape,
            "cmgp": kernel_cmgp, "push": kernel_push, "mjx": kernel_mjx}
+# sizes per kernel: (gpu, cpu, quick); render (B, C, N), filter (B, T, C, N), shape (B, P),
+# cmgp (Q,), push (B, T), mjx (B, control steps)
+SIZES = {"render": ((1000, 100, 2048), (10, 100, 2048), (2, 20, 512)),
+         "filter": ((1000, 50, 100, 2048), (4, 20, 100, 2048), (2, 5, 20, 512)),
+         "shape": ((1024, 2048), (8, 2048), (2, 512)),
+         "cmgp": ((65536,), (4096,), (256,)),
+         "push": ((100000, 50), (10000, 50), (1000, 10)),
+         "mjx": ((1000, 10), (8, 10), (2, 2))}
 
 
 def _bound(row):
@@ -211,13 +218,15 @@ def main(argv=None):
                     help=f"comma-separated, of {','.join(KERNELS)}")
     ap.add_argument("--mjx", action="store_true", help="add the MJX physics step (slow compile)")
     ap.add_argument("--name", default="roofline", help="result file name")
+    ap.add_argument("--quick", action="store_true", help="tiny sizes (a smoke test)")
     a = ap.parse_args(argv)
     names = a.kernels.split(",") + (["mjx"] if a.mjx else [])
     gpu = jax.default_backend() != "cpu"
     b = Bench(a.name)
     lim = device_limits(b, big=gpu)
     for k in names:
-        row = KERNELS[k](b, gpu)
+        size = SIZES[k][2 if a.quick else 0 if gpu else 1]
+        row = KERNELS[k](b, size, gpu)
         row["GBps"] = row["bytes"] / row["run_s"] / 1e9
         row["bandwidth_fraction"] = row["GBps"] / lim["copy_GBps"]
         if row["updates"]:
