@@ -175,8 +175,9 @@ class Prepared(NamedTuple):
     dt: float
 
 
-def _initial_clouds(specs, pose0s, key, n_points: int):
-    """The three initial views of every object at rest (MuJoCo ray casting), fused into clouds."""
+def _initial_clouds(specs, pose0s, key, n_points: int, sigma_depth: float = 0.0):
+    """The three initial views of every object at rest (MuJoCo ray casting, Gaussian depth noise
+    ``sigma_depth`` m), fused into clouds."""
     from vtcm_jax import camera as cam_mod
     from vtcm_jax.sim import rollout
 
@@ -190,20 +191,30 @@ def _initial_clouds(specs, pose0s, key, n_points: int):
         depth = np.asarray(rollout.initial_views(group, jnp.arange(len(idx)), qpos0, cams))
         for j, i in enumerate(idx):
             clouds[i] = rollout.views_to_cloud(depth[j], views[j], n_points=n_points,
-                                               key=jax.random.fold_in(key, i))
+                                               key=jax.random.fold_in(key, i),
+                                               sigma_depth=sigma_depth)
     return clouds
 
 
-def choose_push(fit_beta, pose0, key, n_candidates: int = 64):
-    """The push affordance on the *fitted* superquadric: a boundary point near an end of the
-    long axis (seeded), pushed along its inward normal. Returns (contact [2], direction [2])."""
+def choose_push(fit_beta, pose0, key, n_candidates: int = 64, n_best: int = 4):
+    """The push affordance on the *fitted* superquadric: one of the ``n_best`` most stable of
+    ``n_candidates`` boundary pushes along the inward normal, chosen at random (seeded).
+
+    Stable (project choice; the paper does not say how it picks): the push line passes near the
+    centre (moment arm, in units of the smaller semi-axis) and the boundary is flat there (the
+    normal's turn between the neighbouring candidates, rad), so the finger neither pivots the
+    object hard nor slides off a corner. Returns (contact [2], direction [2]), world frame.
+    """
     from vtcm_jax import push as push_model
 
     pts, dirs = push_model.candidate_pushes(jnp.asarray(fit_beta), jnp.asarray(pose0), n_candidates)
-    k1, k2 = jax.random.split(key)
-    base = int(jax.random.bernoulli(k1)) * (n_candidates // 2)
-    j = (base + int(jax.random.randint(k2, (), -2, 3))) % n_candidates
-    return np.asarray(pts[j]), np.asarray(dirs[j])
+    pts, dirs = np.asarray(pts, np.float64), np.asarray(dirs, np.float64)
+    r = pts - np.asarray(pose0, np.float64)[:2]
+    arm = np.abs(r[:, 0] * dirs[:, 1] - r[:, 1] * dirs[:, 0]) / max(min(fit_beta[2:4]), 1e-6)
+    turn = np.arccos(np.clip(np.sum(np.roll(dirs, 1, 0) * np.roll(dirs, -1, 0), 1), -1.0, 1.0))
+    best = np.argsort(arm + turn, kind="stable")[:n_best]
+    j = int(best[int(jax.random.randint(key, (), 0, n_best))])
+    return pts[j], dirs[j]
 
 
 def prepare(specs, *, seed: int = 0, n_points: int = 2048, sigma_force: float = 0.3,
@@ -213,7 +224,8 @@ def prepare(specs, *, seed: int = 0, n_points: int = 2048, sigma_force: float = 
     Per object: a seeded random yaw at the table centre, three initial views fused into PC_0,
     a batched EMS fit of all clouds, a push chosen on the fitted boundary, then the pushes in MJX
     (batched, one compiled program) with 64 x 64 ray-cast observations and the pad's force reading
-    (Gaussian sensor noise ``sigma_force`` N, ``sigma_depth`` m).
+    (Gaussian sensor noise ``sigma_force`` N, ``sigma_depth`` m; the initial views get the same
+    depth noise).
     """
     from vtcm_jax.pointcloud import pad_clouds
     from vtcm_jax.reestimate import _cloud
@@ -225,9 +237,9 @@ def prepare(specs, *, seed: int = 0, n_points: int = 2048, sigma_force: float = 
     k_cloud, k_push, k_sim = jax.random.split(key, 3)
     rng = np.random.default_rng(seed)
     pose0s = [np.array([0.0, 0.0, rng.uniform(-np.pi, np.pi)]) for _ in specs]
-    clouds = _initial_clouds(specs, pose0s, k_cloud, n_points)
+    clouds = _initial_clouds(specs, pose0s, k_cloud, n_points, sigma_depth)
     pts, mask = pad_clouds(clouds, capacity=max(64, 1 << int(np.ceil(np.log2(n_points)))))
-    fits = fit_superquadrics(pts, mask)
+    fits = fit_superquadrics(pts, mask, table=True)  # every scene object rests on the table
     betas = np.asarray(fits.beta)
     fit_pose = np.stack([np.asarray(fits.translation)[:, 0], np.asarray(fits.translation)[:, 1],
                          np.asarray(fits.yaw)], 1).astype(np.float32)

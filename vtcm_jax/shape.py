@@ -34,11 +34,18 @@ decrease is below ``rel_tol`` or its largest parameter change is below ``param_t
 defaults to 1e-3 rather than the reference's 0.1: a few more cheap iterations buy accuracy.
 
 Initialisation: PCA of the rescaled cloud (yaw model: of its horizontal spread) for the rotation,
-each semi-axis the median |coordinate| along its axis, eps1 = eps2 = 1, ``sigma^2 = V^(1/3)/10``
+each semi-axis the median |coordinate| along its axis, ``sigma^2 = V^(1/3)/10``
 (reference; the yaw model starts at ``V^(1/3)/100``, see ``_init``).
-With the table prior, az starts at 0.75 x the median height above the plane: the cloud's top is
-unreliable under outliers above the object, and starting too tall can lock the radial distance
-into a box twice the height.
+With the table prior, az starts at half the 90th percentile of the heights above the plane: the
+top of a cloud seen from above, robust to a few outliers above the object. (Starting at 0.75 x
+the median height was 1.5x too tall on clouds that are mostly top face, and locked prisms into
+an ``eps1 = 2`` bicone; starting too tall can also lock the radial distance into a box twice the
+height.)
+Multi-start (project choice): EM runs from each ``starts`` pair of initial exponents (default
+``(1, 1)``, the reference's ellipsoid, and ``(0.2, 0.2)``, a box), vmapped, and the run with the
+highest mixture log-likelihood wins. One start from the ellipsoid can lock prisms into an
+``eps1 = 2`` bicone or a 0.2 m blow-up (an octagonal prism of the paper30 set did); semi-axes are
+also capped at 3x the cloud's extent.
 
 Batching: :func:`fit_superquadrics` vmaps one jitted program over padded, masked clouds; the
 capacity is padded to the next power of two so that a new cloud size in the same bucket does not
@@ -62,6 +69,10 @@ SCALE_TO = 10.0  # largest centred coordinate after rescaling (EMS reference)
 MIN_POINTS = 10
 _MIN_CAPACITY = 64
 _SQRT2 = float(np.sqrt(2.0))
+AZ_INIT = (0.5, 0.9)  # table prior: az starts at AZ_INIT[0] x this quantile of the heights
+# semi-axes at most 3x the largest centred coordinate (rescaled to 10): a partial view never
+# hides more than that, and the cap stops a degenerate start from running off to infinity
+_LOG_A_MAX = float(np.log(3.0 * SCALE_TO))
 
 
 class SuperquadricFit(NamedTuple):
@@ -99,6 +110,7 @@ class _Options(NamedTuple):  # static configuration (hashable)
     inner_steps: int
     switch_steps: int
     mstep: str  # "lm" or "lbfgs"
+    starts: tuple  # initial (eps1, eps2) pairs, one EM run each (best mixture likelihood wins)
 
 
 class _Carry(NamedTuple):
@@ -137,7 +149,7 @@ def _eps_to_logit(e):
 def _decode(theta, opts: _Options, table_on, z_table):
     """theta [11] -> (beta [5], R [3, 3], t [3]) in rescaled units."""
     e = sq.EPS_MIN + (sq.EPS_MAX - sq.EPS_MIN) * jax.nn.sigmoid(theta[0:2])
-    a = jnp.exp(theta[2:5])
+    a = jnp.exp(jnp.minimum(theta[2:5], _LOG_A_MAX))
     if opts.pose == "yaw":
         R = sq.yaw_matrix(theta[5])
         t = theta[8:11].at[2].set(jnp.where(table_on, z_table + a[2], theta[10]))
@@ -276,8 +288,8 @@ def _candidates(theta, opts, table_on, z_table):
 
 # ----------------------------------------------------------------------------- one cloud
 def _init(x, m, opts, table_z):
-    """Rescale and initialise one cloud: returns (x_scaled, centre, scale, theta0, sigma2, log p0,
-    table_on, z_table_scaled)."""
+    """Rescale and initialise one cloud: returns (x_scaled, centre, scale, theta0 [S, 11] (one row
+    per start), sigma2, log p0, table_on, z_table_scaled)."""
     w = m.astype(x.dtype)
     n = jnp.maximum(jnp.sum(w), 1.0)
     centre = jnp.sum(x * w[:, None], 0) / n
@@ -319,11 +331,12 @@ def _init(x, m, opts, table_z):
     if opts.pose == "yaw":
         # on the table: centre at z_table + az, with az from the median height above the plane
         # (robust to outliers above the object, unlike the top of the cloud)
-        az_t = jnp.maximum(0.75 * _masked_median(xs[:, 2] - z_table, m), 1e-2)
+        az_t = jnp.maximum(AZ_INIT[0] * _masked_quantile(xs[:, 2] - z_table, m, AZ_INIT[1]), 1e-2)
         a0 = a0.at[2].set(jnp.where(table_on, az_t, a0[2]))
         t0 = t0.at[2].set(jnp.where(table_on, z_table + az_t, 0.0))
     a0 = jnp.maximum(a0, 1e-2)
-    theta0 = _encode(jnp.concatenate([jnp.ones(2, x.dtype), a0]), R, t0)
+    theta0 = jnp.stack([_encode(jnp.concatenate([jnp.asarray(e, x.dtype), a0]), R, t0)
+                        for e in opts.starts])
     # reference: sigma^2 = V^(1/3) / 10. The yaw model's initial pose is much better (vertical
     # axis, centre height from the table), and a 10x smaller start keeps outliers above the object
     # from being absorbed in the first M-steps (measured on generated clouds; 6-DoF keeps /10)
@@ -331,11 +344,15 @@ def _init(x, m, opts, table_z):
     return xs, centre, s, theta0, sigma2, -jnp.log(vol), table_on, z_table
 
 
-def _masked_median(v, m):
+def _masked_quantile(v, m, q: float):
     big = jnp.finfo(v.dtype).max
     srt = jnp.sort(jnp.where(m, v, big))
-    k = jnp.maximum(jnp.sum(m) - 1, 0) // 2
+    k = jnp.floor(q * jnp.maximum(jnp.sum(m) - 1, 0)).astype(jnp.int32)
     return srt[k]
+
+
+def _masked_median(v, m):
+    return _masked_quantile(v, m, 0.5)
 
 
 def _fit_one(x, m, w0, table_z, opts: _Options, rel_tol, cost_tol, param_tol):
@@ -385,9 +402,19 @@ def _fit_one(x, m, w0, table_z, opts: _Options, rel_tol, cost_tol, param_tol):
         # a finished cloud keeps its state (the batched loop runs until every cloud is done)
         return jax.tree.map(lambda a, b: jnp.where(c.done, a, b), c, new)
 
-    c0 = _Carry(theta0, sigma2_0, jnp.asarray(jnp.inf, xs.dtype), jnp.asarray(0, jnp.int32),
-                jnp.asarray(0, jnp.int32), jnp.asarray(False))
-    c = jax.lax.while_loop(lambda c: ~c.done, em_step, c0)
+    def run(th0):
+        c0 = _Carry(th0, sigma2_0, jnp.asarray(jnp.inf, xs.dtype), jnp.asarray(0, jnp.int32),
+                    jnp.asarray(0, jnp.int32), jnp.asarray(False))
+        return jax.lax.while_loop(lambda c: ~c.done, em_step, c0)
+
+    def loglik(c):  # the mixture's log-likelihood: comparable across starts
+        d2 = dist2(c.theta)
+        log_in = -d2 / (2.0 * c.sigma2) - 1.5 * jnp.log(2.0 * jnp.pi * c.sigma2)
+        ll = jnp.logaddexp(log_in + jnp.log1p(-w0), jnp.log(w0) + log_p0)
+        return jnp.where(jnp.all(jnp.isfinite(c.theta)), jnp.sum(w * ll), -jnp.inf)
+
+    cs = jax.vmap(run)(theta0)
+    c = jax.tree.map(lambda a: a[jnp.argmax(jax.vmap(loglik)(cs))], cs)
 
     beta, R, t = _decode(c.theta, opts, table_on, z_table)
     p = _posterior(dist2(c.theta), c.sigma2, log_outlier) * w
@@ -433,7 +460,8 @@ def batched_fitter(*, outlier_ratio: float = 0.1, pose: str = "yaw", table: bool
                    table_z: float = 0.0, max_iters: int = 20, max_switches: int = 3,
                    mstep: str = "lm", inner_steps: int | None = None,
                    switch_steps: int | None = None,
-                   rel_tol: float = 1e-3, cost_tol: float = 1e-8, param_tol: float = 1e-4):
+                   rel_tol: float = 1e-3, cost_tol: float = 1e-8, param_tol: float = 1e-4,
+                   starts=((1.0, 1.0), (0.2, 0.2))):
     """The batched fit as a jittable ``f(points [B, C, 3], mask [B, C]) -> SuperquadricFit`` on
     already padded, validated arrays (no host checks). Options as in :func:`fit_superquadrics`."""
     w0, table_s = _check_options(outlier_ratio, pose, table)
@@ -444,7 +472,8 @@ def batched_fitter(*, outlier_ratio: float = 0.1, pose: str = "yaw", table: bool
     if switch_steps is None:
         switch_steps = 5 if mstep == "lm" else 10
     opts = _Options(pose, table_s, int(max_iters), int(max_switches), int(inner_steps),
-                    int(switch_steps), mstep)
+                    int(switch_steps), mstep,
+                    tuple((float(a), float(b)) for a, b in starts))
     consts = tuple(jnp.asarray(v, jnp.float32) for v in (w0, table_z, rel_tol, cost_tol, param_tol))
     return lambda points, mask: _fit_batch(points, mask, *consts, opts=opts)
 
@@ -465,7 +494,8 @@ def fit_superquadrics(points, mask=None, *, outlier_ratio: float = 0.1, pose: st
         ``inner_steps`` (M-step iterations: 3 for LM, 10 for L-BFGS), ``switch_steps`` (per
         candidate: 5 for LM, 10 for L-BFGS), and the stop
         tolerances ``rel_tol`` (1e-3), ``cost_tol`` (1e-8, mean weighted squared distance in the
-        rescaled frame), ``param_tol`` (1e-4) (A6).
+        rescaled frame), ``param_tol`` (1e-4) (A6); ``starts``, initial ``(eps1, eps2)`` pairs
+        (default ``((1, 1), (0.2, 0.2))``, best mixture likelihood wins).
     Returns a :class:`SuperquadricFit` whose leaves have a leading ``[B]`` axis.
     """
     fn = batched_fitter(outlier_ratio=outlier_ratio, pose=pose, table=table, **options)

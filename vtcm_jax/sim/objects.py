@@ -219,8 +219,8 @@ def prism(name, sides, radius, half_height, mass, friction=MU_TABLE, rotation=0.
 # ----------------------------------------------------------------------------- the paper's set
 def paper30() -> list[ObjectSpec]:
     """30 objects standing in for the paper's set (Sec. IV): 20 configurable shapes with masses
-    0.07 to 1.0 kg, similar shapes carrying different masses, and 10 everyday objects
-    approximated by primitives or superquadrics (sizes and masses of typical items).
+    0.07 to 1.0 kg, similar shapes carrying different masses, and the 10 everyday trimesh
+    meshes of :func:`everyday`.
 
     Every object satisfies ``mu az < min footprint half-width`` so that a push at the centre
     height cannot tip it."""
@@ -245,17 +245,50 @@ def paper30() -> list[ObjectSpec]:
         superquadric("rounded_box_heavy", 0.5, 0.5, (0.045, 0.035, 0.03), 1.00),
         superquadric("barrel", 0.5, 1.0, (0.035, 0.035, 0.04), 0.07),
         superquadric("pillow", 1.5, 0.3, (0.05, 0.04, 0.025), 0.65),
-        # everyday objects (approximations)
-        cylinder("mug", 0.04, 0.05, 0.35),
-        superquadric("bottle", 0.3, 1.0, (0.035, 0.035, 0.09), 0.55),
-        cylinder("soda_can", 0.033, 0.061, 0.37),
-        box("book", (0.1, 0.075, 0.015), 0.60),
-        box("cereal_box", (0.1, 0.07, 0.03), 0.37),
-        ellipsoid("apple", (0.038, 0.038, 0.035), 0.16),
-        superquadric("soap_bar", 0.4, 0.4, (0.045, 0.03, 0.015), 0.12),
-        cylinder("tuna_can", 0.043, 0.02, 0.18),
-        box("sponge", (0.05, 0.035, 0.02), 0.05),
-        superquadric("jam_jar", 0.3, 1.0, (0.04, 0.04, 0.05), 0.80),
+    ]
+    return s + everyday()
+
+
+# ----------------------------------------------------------------------------- everyday meshes
+def _revolved(profile, sections: int = 24):
+    """Vertices of a solid of revolution about z from a ``[(radius, z), ...]`` profile, m."""
+    import trimesh
+
+    return trimesh.creation.revolve(np.asarray(profile, np.float64), sections=sections).vertices
+
+
+def _mesh(name, verts, mass, friction=MU_TABLE) -> ObjectSpec:
+    key = "everyday:" + name
+    return _from_vertices(name, "mesh", np.asarray(verts, np.float64), mass, friction, key)
+
+
+def everyday() -> list[ObjectSpec]:
+    """The 10 everyday objects of ``paper30``, built as trimesh meshes with sizes, masses and
+    frictions of typical items. Like every mesh object, the scene uses the convex hull (a mug's
+    handle fills out to a D-shaped footprint) and the ground-truth ``beta`` is the superellipse
+    fitted to the hull's footprint."""
+    import trimesh
+
+    mug = np.concatenate([  # body + handle
+        trimesh.creation.cylinder(0.04, 0.10, sections=24).vertices,
+        trimesh.creation.box((0.012, 0.02, 0.06)).vertices + [0.048, 0.0, 0.0]])
+    apple = trimesh.creation.icosphere(2, 0.038).vertices * [1.0, 1.0, 0.92]
+    soap = trimesh.creation.capsule(0.06, 0.015, count=[12, 12]).vertices  # along z
+    soap = soap[:, [2, 0, 1]] * [1.0, 2.0, 1.0]  # lying down, widened to a bar
+    return [
+        _mesh("mug", mug, 0.35, 0.35),
+        _mesh("bottle", _revolved([(0, 0), (0.035, 0), (0.035, 0.12), (0.014, 0.16),
+                                   (0.013, 0.18), (0, 0.18)]), 0.55),
+        _mesh("soda_can", _revolved([(0, 0), (0.027, 0), (0.033, 0.008), (0.033, 0.112),
+                                     (0.027, 0.122), (0, 0.122)]), 0.37, 0.25),
+        _mesh("book", trimesh.creation.box((0.2, 0.15, 0.03)).vertices, 0.60, 0.4),
+        _mesh("cereal_box", trimesh.creation.box((0.2, 0.14, 0.06)).vertices, 0.37, 0.35),
+        _mesh("apple", apple, 0.16, 0.4),
+        _mesh("soap_bar", soap, 0.12, 0.3),
+        _mesh("tuna_can", _revolved([(0, 0), (0.043, 0), (0.043, 0.04), (0, 0.04)]), 0.18, 0.25),
+        _mesh("sponge", trimesh.creation.box((0.1, 0.07, 0.04)).vertices, 0.05, 0.5),
+        _mesh("jam_jar", _revolved([(0, 0), (0.04, 0), (0.04, 0.085), (0.042, 0.087),
+                                    (0.042, 0.1), (0, 0.1)]), 0.80, 0.3),
     ]
     return s
 
