@@ -115,7 +115,11 @@ def main(argv=None):
         args = (truth.poses[:, 0], prior_cov, obs, model, truth.mass, params.q_diag, r_inv)
         compile_s, run_s = b.time_jax(fn, *args, repeats=a.repeats)
         if ref_s is None and a.ref_steps > 0:
-            ref_s = filterpy_reference(model, obs, truth, prior_cov, params, a.ref_steps)
+            try:
+                ref_s = filterpy_reference(model, obs, truth, prior_cov, params, a.ref_steps)
+            except ImportError as e:  # filterpy is a dev extra
+                print(f"  filterpy reference skipped: {e}")
+                a.ref_steps = 0
         means = np.asarray(jax.jit(fn)(*args)[0])
         err = np.abs(means[:, -1, :2] - np.asarray(truth.poses[:, -1, :2])).max(axis=1)
         sps = n * a.steps / run_s

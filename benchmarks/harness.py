@@ -25,7 +25,9 @@ from importlib import metadata
 import jax
 import jax.numpy as jnp
 
-RESULTS = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results")
+# results/ next to the scripts, or the folder named by BENCH_RESULTS (smoke tests)
+RESULTS = os.environ.get("BENCH_RESULTS") or os.path.join(
+    os.path.dirname(os.path.abspath(__file__)), "results")
 
 
 def environment() -> dict:
