@@ -52,8 +52,9 @@ def main(argv=None):
         phys = lambda stacked, heights, pb: rollout._push_batch(group, stacked, heights, pb,
                                                                 steps=steps, n_sub=n_sub)
         c_s, r_s = bench.time_jax(phys, group.stacked, group.height, pb, repeats=a.repeats)
-        row = dict(batch=B, duration_s=duration, physics_steps=steps * n_sub,
-                   compile_s=c_s, run_s=r_s, pushes_per_s=B / r_s)
+        bench.record(batch=B, duration_s=duration, physics_steps=steps * n_sub,
+                     compile_s=c_s, run_s=r_s, pushes_per_s=B / r_s)
+        row = bench.rows[-1]  # completed below by the image timings (kept if they time out)
         if not a.no_images:
             res = phys(group.stacked, group.height, pb)
             cams = rollout.stack_cameras([camera.observation_camera()] * B)
@@ -63,7 +64,10 @@ def main(argv=None):
                                     repeats=a.repeats)
             row.update(images_compile_s=ci, images_run_s=ri,
                        pushes_per_s_with_images=B / (r_s + ri))
-        bench.record(**row)
+            print(f"  images: compile_s={ci:.4g}, run_s={ri:.4g}, "
+                  f"pushes_per_s_with_images={B / (r_s + ri):.4g}", flush=True)
+            if os.environ.get("BENCH_AUTOSAVE") == "1":
+                bench.save(quiet=True)
     bench.save()
     return 0
 

@@ -110,8 +110,11 @@ def main(argv=None):
     params = F.default_params()
     fn = jax.vmap(pose_ukf, (0, 0, 0, 0, 0, None, None))
     ref_s = None
-    for n in [int(s) for s in a.sizes.split(",")]:
-        model, obs, truth, prior_cov, r_inv = inputs(n, a.steps, a.points, params)
+    sizes = [int(s) for s in a.sizes.split(",")]
+    data = inputs(max(sizes), a.steps, a.points, params)  # generated once, sliced per batch
+    for n in sizes:
+        model, obs, truth, prior_cov = (jax.tree.map(lambda x, n=n: x[:n], d) for d in data[:4])
+        r_inv = data[4]
         args = (truth.poses[:, 0], prior_cov, obs, model, truth.mass, params.q_diag, r_inv)
         compile_s, run_s = b.time_jax(fn, *args, repeats=a.repeats)
         if ref_s is None and a.ref_steps > 0:

@@ -75,7 +75,8 @@ else
   # 6. UKF pose filter vs filterpy
   step 50 ukf bench_ukf.py --sizes 1,100,1000 --ref-steps 2
   # 7. MJX pushes (slowest: ~25 s compile per program, batch 1000 x 1,000 physics steps)
-  step 600 sim bench_sim.py --sizes 1,30,1000 --repeats 1
+  #    (batch 1 last: the H200 run has it; 1,000 was never measured)
+  step 600 sim bench_sim.py --sizes 30,1000,1 --repeats 1
 fi
 echo "=== done in $((SECONDS - start)) s; results in $RES"
 collect
