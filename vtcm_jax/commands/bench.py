@@ -12,10 +12,13 @@ from vtcm_jax.errors import InputError
 _HELP = """\
 Run the benchmark set in benchmarks/ (a source checkout is needed; the scripts are not part of
 the installed package): shape fit (EMS vs SciPy), render + log-likelihood (vs NumPy), dual
-filter (vs the NumPy loop filter), CM-GP (vs scikit-learn), push model and MJX rollouts. Each
-script times compilation and execution apart and writes benchmarks/results/NAME-BACKEND.json
-with the machine, device, versions and date. --quick runs small sizes (a minute or two on a
-laptop CPU); the default runs the CPU sizes of benchmarks/README.md; --gpu the GPU sizes.
+filter (vs the NumPy loop filter), UKF pose filter (vs filterpy), batch re-estimation from logs
+(vs the NumPy filter), CM-GP (vs scikit-learn), push model, MJX rollouts, the roofline (each
+kernel against the measured bandwidth and scatter limits) and the B / C / N sweep. Each script
+times compilation and execution apart and writes benchmarks/results/NAME-BACKEND.json with the
+machine, device, versions and date. --quick runs small sizes (a few minutes on a laptop CPU);
+the default runs the CPU sizes of benchmarks/README.md; --gpu the GPU sizes (for one budgeted
+GPU run see benchmarks/run_gpu.sh).
 """
 
 _SETS = {
@@ -23,26 +26,51 @@ _SETS = {
         ["bench_shape.py", "--sizes", "1,8", "--ref-clouds", "2"],
         ["bench_render.py", "--sizes", "1,10"],
         ["bench_filter.py", "--sizes", "1,10", "--ref-interactions", "1"],
+        ["bench_ukf.py", "--sizes", "1,2", "--steps", "10", "--ref-steps", "1"],
+        [
+            "bench_reestimate.py",
+            "--sizes",
+            "1,2",
+            "--unique",
+            "2",
+            "--steps",
+            "10",
+            "--ref-interactions",
+            "1",
+        ],
         ["bench_cmgp.py", "--quick"],
         ["bench_push.py"],
+        ["roofline.py", "--quick"],
     ],
     "cpu": [
         ["bench_shape.py", "--sizes", "1,64"],
         ["bench_render.py", "--sizes", "1,100"],
         ["bench_filter.py", "--sizes", "1,100", "--ref-interactions", "1"],
+        ["bench_ukf.py", "--sizes", "1,10", "--ref-steps", "3"],
+        ["bench_reestimate.py", "--sizes", "1,32", "--ref-interactions", "2"],
         ["bench_cmgp.py"],
         ["bench_push.py"],
         ["bench_sim.py", "--sizes", "1,30"],
+        ["roofline.py"],
+        ["sweep.py"],
     ],
     "gpu": [
         ["bench_shape.py", "--sizes", "1,64,1024"],
         ["bench_render.py", "--sizes", "1,100,1000"],
         ["bench_filter.py", "--sizes", "1,100,1000", "--ref-interactions", "1"],
+        ["bench_ukf.py", "--sizes", "1,100,1000", "--ref-steps", "2"],
+        ["bench_reestimate.py", "--sizes", "1,100,1000", "--ref-interactions", "2"],
         ["bench_cmgp.py"],
         ["bench_push.py"],
         ["bench_sim.py", "--sizes", "1,30,1000"],
+        ["roofline.py"],
+        ["sweep.py", "--gpu-sizes"],
     ],
 }
+
+
+def _stem(script: str) -> str:
+    return script.removesuffix(".py").removeprefix("bench_")
 
 
 def register(subparsers) -> None:
@@ -55,7 +83,9 @@ def register(subparsers) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--quick", action="store_true", help="small sizes")
     g.add_argument("--gpu", action="store_true", help="the GPU sizes")
-    p.add_argument("--only", default=None, help="comma-separated script names, e.g. filter,render")
+    p.add_argument(
+        "--only", default=None, help="comma-separated script names, e.g. filter,render,roofline"
+    )
     p.set_defaults(func=run)
 
 
@@ -69,14 +99,11 @@ def run(args) -> int:
         )
     scripts = _SETS["quick" if args.quick else "gpu" if args.gpu else "cpu"]
     if args.only:
-        want = {
-            f"bench_{w.strip().removeprefix('bench_').removesuffix('.py')}.py"
-            for w in args.only.split(",")
-        }
-        unknown = want - {s[0] for s in scripts}
+        want = {_stem(w.strip()) for w in args.only.split(",")}
+        unknown = want - {_stem(s[0]) for s in scripts}
         if unknown:
             raise InputError(f"--only: unknown benchmark(s) {', '.join(sorted(unknown))}")
-        scripts = [s for s in scripts if s[0] in want]
+        scripts = [s for s in scripts if _stem(s[0]) in want]
     failed = []
     for cmd in scripts:  # one process per script: separate compilation caches and memory
         print(f"=== {' '.join(cmd)}", flush=True)
