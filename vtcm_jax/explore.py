@@ -25,8 +25,9 @@ import numpy as np
 from vtcm_jax import cmgp
 from vtcm_jax import filter as F
 from vtcm_jax import surprise as surprise_mod
-from vtcm_jax.surprise import ALPHA
 from vtcm_jax.estimator import InteractionModel, estimate, model_from_log
+from vtcm_jax.superquadric import canonical
+from vtcm_jax.surprise import ALPHA
 
 TOLERANCE = 0.10  # "converged" = within 10 % of the truth
 # A8 in the loop: the CM-GP's predictive std is floored at PRIOR_STD_MIN and its white noise at
@@ -39,7 +40,7 @@ NOISE_MIN = 1e-2  # lower bound of sigma_n^2 / s_y^2
 class LoopData(NamedTuple):
     """Per-object inputs of the loop, batched over objects on axis 0 (natural order)."""
 
-    beta: jax.Array  # [n, 5] fitted canonical superquadrics (the GP's inputs)
+    beta: jax.Array  # [n, 5] fitted superquadrics, duality representatives (the GP's inputs)
     gt_mass: jax.Array  # [n] kg (for evaluation only; the loop never reads it)
     model: InteractionModel  # [n] process/observation-model inputs
     obs: F.Observations  # [n] observations of the push
@@ -259,7 +260,10 @@ def prepare(specs, *, seed: int = 0, n_points: int = 2048, sigma_force: float = 
                                      pusher_radius=PUSHER_RADIUS))
         obss.append(F.make_observations(it.images, it.forces))
     stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)
-    data = LoopData(jnp.asarray(betas), jnp.asarray([s.mass for s in specs], jnp.float32),
+    # the GP's inputs: one representative per shape (a square fitted as a diamond would look
+    # like a new shape to the GP and get its twin's mass with false confidence)
+    data = LoopData(canonical(jnp.asarray(betas)),
+                    jnp.asarray([s.mass for s in specs], jnp.float32),
                     stack(models), stack(obss), jnp.asarray(fit_pose))
     return Prepared(data, [s.name for s in specs], fits,
                     np.stack([it.poses for it in records]), float(records[0].dt))

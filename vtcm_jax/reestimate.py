@@ -29,6 +29,7 @@ from vtcm_jax import cmgp, sharding
 from vtcm_jax import filter as F
 from vtcm_jax.errors import InputError
 from vtcm_jax.estimator import estimate_batch, model_from_log
+from vtcm_jax.superquadric import canonical
 
 CLOUD_POINTS = 2048  # PC_0 capacity for the renderer (subsampled / padded with a mask)
 FLAT = (cmgp.PRIOR_MEAN, cmgp.PRIOR_VAR)
@@ -46,7 +47,8 @@ class Prior:
     def for_shapes(self, betas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         n = betas.shape[0]
         if self.kind == "cm":
-            mu, var = cmgp.predict(self.gp, jnp.asarray(betas))
+            # the loop's GP inputs are duality representatives (explore.prepare)
+            mu, var = cmgp.predict(self.gp, canonical(jnp.asarray(betas)))
             return np.asarray(mu), np.asarray(var)
         return np.full(n, self.mean), np.full(n, self.var)
 

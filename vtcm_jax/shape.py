@@ -68,7 +68,6 @@ from vtcm_jax.errors import InputError
 SCALE_TO = 10.0  # largest centred coordinate after rescaling (EMS reference)
 MIN_POINTS = 10
 _MIN_CAPACITY = 64
-_SQRT2 = float(np.sqrt(2.0))
 AZ_INIT = (0.5, 0.9)  # table prior: az starts at AZ_INIT[0] x this quantile of the heights
 # semi-axes at most 3x the largest centred coordinate (rescaled to 10): a partial view never
 # hides more than that, and the cap stops a degenerate start from running off to infinity
@@ -243,16 +242,11 @@ def _cycle(beta, R, shift: int):
     return b, R[:, perm]
 
 
-def _dual_k(eps):
-    return jnp.where(eps <= 1.0, (1.0 - _SQRT2) * eps + _SQRT2,
-                     (_SQRT2 / 2 - 1.0) * eps + 2.0 - _SQRT2 / 2)
-
-
 def _duality(beta, R):
     """Duality candidate for a superquadric whose (x, y) pair spans the cross-section: rotate 45
     degrees about z, eps2 -> 2 - eps2, in-plane scales k(eps2) min(ax, ay)."""
     e2 = beta[1]
-    s = _dual_k(e2) * jnp.minimum(beta[2], beta[3])
+    s = sq.dual_scale(e2) * jnp.minimum(beta[2], beta[3])
     b = jnp.stack([beta[0], 2.0 - e2, s, s, beta[4]])
     return b, R @ sq.yaw_matrix(jnp.pi / 4)
 

@@ -127,6 +127,27 @@ def surface_grid(beta, n_eta: int = 64, n_omega: int = 128):
     return f(ee, ww, beta)
 
 
+# ----------------------------------------------------------------------------- duality
+def dual_scale(eps2):
+    """Scale factor ``k(eps2)`` of the duality (Liu et al. 2022): the superellipse ``(eps2, a, a)``
+    turned by 45 degrees is approximately ``(2 - eps2, k a, k a)``; exact at eps2 in {0, 1, 2}."""
+    s2 = float(np.sqrt(2.0))
+    return jnp.where(eps2 <= 1.0, (1.0 - s2) * eps2 + s2, (s2 / 2 - 1.0) * eps2 + 2.0 - s2 / 2)
+
+
+def canonical(beta, tol: float = 0.05):
+    """One representative of shapes that differ only by the duality: ``beta [..., 5]`` with
+    ``eps2 > 1`` and ``ax, ay`` within ``tol`` of each other maps to its dual (``eps2 <= 1``),
+    e.g. a square fitted as a diamond (``eps2 = 2``) back to the square. Use it where the
+    representation must not matter (the CM-GP's inputs); the pose is not returned."""
+    beta = jnp.asarray(beta)
+    e2, ax, ay = beta[..., 1], beta[..., 2], beta[..., 3]
+    flip = (e2 > 1.0) & (jnp.abs(ax - ay) <= tol * jnp.maximum(ax, ay))
+    s = dual_scale(e2) * jnp.minimum(ax, ay)
+    dual = jnp.stack([beta[..., 0], jnp.maximum(2.0 - e2, EPS_MIN), s, s, beta[..., 4]], -1)
+    return jnp.where(flip[..., None], dual, beta)
+
+
 # ----------------------------------------------------------------------------- measures
 def _beta_fn(a, b):
     return jnp.exp(gammaln(a) + gammaln(b) - gammaln(a + b))
