@@ -25,7 +25,7 @@ def _inter(T=7, rng=None):
         cameras=cams, view_depth=f(3, 120, 160), cloud=f(50, 3), contact=f(2),
         direction=np.array([1.0, 0.0], np.float32), speed=0.025, duration=T * 0.1, dt=0.1,
         images=f(T, 64, 64), forces=f(T, 2), time=((np.arange(T) + 1) * 0.1).astype(np.float32),
-        pusher=f(T + 1, 3))
+        pusher=f(T + 1, 3), pusher_radius=0.008)
 
 
 def test_round_trip(tmp_path):
@@ -107,3 +107,14 @@ def test_read_rejects_non_hdf5(tmp_path):
         L.read_interaction(str(p))
     with pytest.raises(InputError, match="no such file"):
         L.read_interaction(str(tmp_path / "missing.h5"))
+
+
+def test_pusher_radius_default_and_bad_value(tmp_path):
+    p = L.write_interaction(str(tmp_path / "a.h5"), _inter())
+    with h5py.File(p, "a") as f:  # a log written before the attribute existed
+        del f["push"].attrs["pusher_radius"]
+    assert L.read_interaction(p).pusher_radius == L.DEFAULT_PUSHER_RADIUS
+    with h5py.File(p, "a") as f:
+        f["push"].attrs["pusher_radius"] = -0.01
+    with pytest.raises(InputError, match="pusher_radius"):
+        L.read_interaction(p)

@@ -46,17 +46,19 @@ def process(model: InteractionModel, pose, mass, k):
 
 
 def model_from_log(
-    inter, beta, pose0, cloud, cloud_mask, *, pusher_radius: float
+    inter, beta, pose0, cloud, cloud_mask, *, pusher_radius: float | None = None
 ) -> InteractionModel:
     """Filter inputs for one logged push (:class:`vtcm_jax.logs.Interaction`), given the fitted
     superquadric ``beta [5]`` and pose ``pose0 [3]`` and the padded cloud PC_0 ``[N, 3]`` + mask.
 
-    The contact path is the logged pusher centre advanced by ``pusher_radius`` (m) along the push
-    direction: the front of the finger pad is the model's point pusher.
+    The contact path is the logged pusher centre advanced by ``pusher_radius`` (m; default: the
+    log's ``pusher_radius``) along the push direction: the front of the finger pad is the
+    model's point pusher.
     """
     d = np.asarray(inter.direction, np.float32)
     d = d / max(float(np.linalg.norm(d)), 1e-12)
-    path = np.asarray(inter.pusher, np.float32)[:, :2] + pusher_radius * d
+    r = inter.pusher_radius if pusher_radius is None else pusher_radius
+    path = np.asarray(inter.pusher, np.float32)[:, :2] + r * d
     pp = push_model.make_params(beta, mu=inter.friction, mu_r=inter.mu_r)
     return InteractionModel(
         pp,

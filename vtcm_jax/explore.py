@@ -232,7 +232,6 @@ def prepare(specs, *, seed: int = 0, n_points: int = 2048, sigma_force: float = 
     from vtcm_jax.reestimate import _cloud
     from vtcm_jax.shape import fit_superquadrics
     from vtcm_jax.sim import dataset
-    from vtcm_jax.sim.scene import PUSHER_RADIUS
 
     key = jax.random.PRNGKey(seed)
     k_cloud, k_push, k_sim = jax.random.split(key, 3)
@@ -256,8 +255,7 @@ def prepare(specs, *, seed: int = 0, n_points: int = 2048, sigma_force: float = 
     models, obss = [], []
     for i, it in enumerate(records):  # host-side packing per object
         cloud, cmask = _cloud(clouds[i], n_points, rng)
-        models.append(model_from_log(it, betas[i], fit_pose[i], cloud, cmask,
-                                     pusher_radius=PUSHER_RADIUS))
+        models.append(model_from_log(it, betas[i], fit_pose[i], cloud, cmask))
         obss.append(F.make_observations(it.images, it.forces))
     stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)
     # the GP's inputs: one representative per shape (a square fitted as a diamond would look

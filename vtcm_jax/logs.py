@@ -12,7 +12,9 @@ Layout (all float32 unless noted; units m, kg, N, s, rad; world frame: table z =
     /initial_views
         depth     [3,H,W] camera-frame depth of the object (m), 0 off the object
         cloud     [N,3]   fused world point cloud of the object (N may be 0)
-    /push                 attrs: speed (m/s), duration (s), dt (s)
+    /push                 attrs: speed (m/s), duration (s), dt (s), pusher_radius (m; the finger
+                          pad's radius, its front is the contact; optional, files without it
+                          read as 0.005, the simulated pad)
         contact   [2]     contact point (world)
         direction [2]     unit push direction (world)
     /steps
@@ -38,6 +40,7 @@ from vtcm_jax.errors import InputError
 
 SCHEMA_VERSION = 1
 CAMERA_NAMES = ("view0", "view1", "view2", "observation")
+DEFAULT_PUSHER_RADIUS = 0.005  # m, the simulated finger pad (vtcm_jax.sim.scene.PUSHER_RADIUS)
 
 
 class CameraRecord(NamedTuple):
@@ -83,6 +86,7 @@ class Interaction(NamedTuple):
     forces: np.ndarray  # [T, 2]
     time: np.ndarray  # [T]
     pusher: np.ndarray  # [T+1, 3]
+    pusher_radius: float = DEFAULT_PUSHER_RADIUS  # m
 
     @property
     def steps(self) -> int:
@@ -122,7 +126,7 @@ def write_interaction(path: str, inter: Interaction) -> str:
             v["cloud"] = f32(inter.cloud).reshape(-1, 3)
             p = f.create_group("push")
             p.attrs.update(speed=float(inter.speed), duration=float(inter.duration),
-                           dt=float(inter.dt))
+                           dt=float(inter.dt), pusher_radius=float(inter.pusher_radius))
             p["contact"], p["direction"] = f32(inter.contact), f32(inter.direction)
             s = f.create_group("steps")
             s.create_dataset("images", data=f32(inter.images), compression="gzip")
@@ -195,7 +199,7 @@ def read_interaction(path: str) -> Interaction:
                                    float(_get(g, "z_far", path, ())), h, w)
         vh, vw = cams["view0"].height, cams["view0"].width
         oh, ow = cams["observation"].height, cams["observation"].width
-        return Interaction(
+        inter = Interaction(
             name=_attr(o, "name", path, str), mass=_attr(o, "mass", path),
             friction=_attr(o, "friction", path), mu_r=_attr(o, "mu_r", path),
             beta=_get(o, "beta", path, (5,)), poses=_get(o, "poses", path, (T + 1, 3)),
@@ -205,4 +209,10 @@ def read_interaction(path: str) -> Interaction:
             speed=_attr(p, "speed", path), duration=_attr(p, "duration", path),
             dt=_attr(p, "dt", path), images=_get(s, "images", path, (T, oh, ow)),
             forces=forces, time=_get(s, "time", path, (T,)),
-            pusher=_get(s, "pusher", path, (T + 1, 3)))
+            pusher=_get(s, "pusher", path, (T + 1, 3)),
+            pusher_radius=(_attr(p, "pusher_radius", path) if "pusher_radius" in p.attrs
+                           else DEFAULT_PUSHER_RADIUS))
+        if not 0.0 <= inter.pusher_radius < 0.1:
+            raise InputError(f"{path}: attribute /push.pusher_radius = {inter.pusher_radius} m "
+                             "is outside [0, 0.1)")
+        return inter

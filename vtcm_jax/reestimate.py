@@ -135,12 +135,10 @@ def build_inputs(
     """Filter inputs ``(priors, observations, models, betas)`` for logged interactions, batched.
 
     ``fits`` is the batched :class:`vtcm_jax.shape.SuperquadricFit` of their clouds. The contact
-    path is the logged pusher centre advanced by the pusher radius along the push direction
-    (the front of the finger pad touches the object).
+    path is the logged pusher centre advanced by the pusher radius (m; default: each log's
+    ``pusher_radius``) along the push direction (the front of the finger pad touches the object).
     """
-    from vtcm_jax.sim.scene import PUSHER_RADIUS
-
-    r = PUSHER_RADIUS if pusher_radius is None else pusher_radius
+    r = pusher_radius
     rng = np.random.default_rng(seed)
     betas = np.asarray(fits.beta)
     yaw = np.asarray(fits.yaw)

@@ -132,7 +132,7 @@ def run_pushes(specs, pushes: list[Push], *, key, duration=5.0, dt=rollout.DT, s
                     direction=np.asarray(p.direction, np.float32), speed=float(speed),
                     duration=float(duration), dt=float(dt), images=img_j, forces=forces[j],
                     time=((np.arange(T) + 1) * dt).astype(np.float32),
-                    pusher=res_np.pusher[j])
+                    pusher=res_np.pusher[j], pusher_radius=scene.PUSHER_RADIUS)
                 yield p, inter
             if progress is not None:
                 progress(n)

@@ -561,7 +561,7 @@ def run_pushes(specs, pushes, *, key, duration=5.0, dt=rollout.DT, speed=0.025,
             direction=np.asarray(p.direction, np.float32), speed=float(speed),
             duration=float(duration), dt=float(dt), images=img, forces=forces,
             time=((np.arange(T) + 1) * dt).astype(np.float32),
-            pusher=r.pusher.astype(np.float32))
+            pusher=r.pusher.astype(np.float32), pusher_radius=scene.PUSHER_RADIUS)
         yield p, inter
         if progress is not None:
             progress(1)

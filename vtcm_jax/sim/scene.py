@@ -86,7 +86,7 @@ from vtcm_jax.sim.objects import ObjectSpec, footprint_polygon, mean_distance
 TIMESTEP = 0.005  # s; 20 physics steps per 0.1 s control step
 N_SUPPORT = 16
 SUPPORT_RADIUS = 0.002  # m
-PUSHER_RADIUS = 0.005  # m
+PUSHER_RADIUS = 0.005  # m (logs.DEFAULT_PUSHER_RADIUS reads old logs with this value)
 PAD_MASS = 0.5  # kg; with KP: natural frequency 200 rad/s, stable at TIMESTEP (implicitfast)
 KP = 20000.0  # N/m, pusher position servo
 KV = 200.0  # N s/m, critical damping 2 sqrt(KP PAD_MASS)
