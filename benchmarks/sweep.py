@@ -88,6 +88,7 @@ def plot(rows, env, base, path):
     point belongs to every axis."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullLocator
 
     kernels = [("filter", "interaction-steps/s"), ("render", "renders/s")]
     axes = [("batch", "B", "batch size B"), ("sigma", "C", "sigma points C"),
@@ -99,10 +100,16 @@ def plot(rows, env, base, path):
             ax = fig.add_subplot(2, 3, 3 * i + j + 1)
             pts = sorted({r[key]: r["per_s"] for r in rows if r.get("kernel") == kern and (
                 r["axis"] == axis or (r["B"], r["C"], r["N"]) == tuple(base))}.items())
-            if pts:
-                ax.plot(*zip(*pts, strict=True), "o-")
             ax.set_xscale("log")
             ax.set_yscale("log")
+            if pts:
+                xs, ys = zip(*pts, strict=True)
+                ax.plot(xs, ys, "o-")
+                ax.set_xticks(xs, [str(x) for x in xs])
+                ax.xaxis.set_minor_locator(NullLocator())
+                ax.yaxis.set_major_locator(LogLocator(subs=(1.0, 1.5, 2.0, 3.0, 5.0, 7.0)))
+                ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:.3g}"))
+                ax.yaxis.set_minor_locator(NullLocator())
             ax.set_xlabel(label)
             ax.set_ylabel(f"{kern}: {unit}")
             ax.grid(True, which="both", alpha=0.3)
@@ -122,7 +129,19 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, help="filter steps per interaction (CPU 10, GPU 20)")
     ap.add_argument("--kernels", default="filter,render")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--replot", metavar="JSON", help="only redraw the figure of a sweep JSON")
     a = ap.parse_args(argv)
+    if a.replot:
+        import json
+
+        with open(a.replot) as f:
+            doc = json.load(f)
+        rows = doc["rows"]
+        base = next((r["B"], r["C"], r["N"]) for r in rows if r.get("kind") == "sweep_base")
+        path = a.replot.removesuffix(".json") + ".png"
+        plot(rows, doc["env"], base, path)
+        print(f"  -> {path}")
+        return
     d = GPU if a.gpu_sizes else CPU
     ints = lambda s: [int(x) for x in s.split(",")]
     batch, sigma, points, base = (ints(getattr(a, k) or d[k])
@@ -135,6 +154,7 @@ def main(argv=None):
     for _, B, _, N in cfgs:
         need[N] = max(need.get(N, 0), B)
     data = Data(steps, need)
+    b.record(kind="sweep_base", B=base[0], C=base[1], N=base[2], steps=steps)
     for kern in a.kernels.split(","):
         for axis, B, C, N in cfgs:
             if kern == "filter":
