@@ -244,7 +244,8 @@ def _run_group(items, prior, params, options, chunk, key, doc, seed):
         [it.cloud for it in inters] + [inters[-1].cloud] * (chunk - len(inters)),
         capacity=4096 if max(len(it.cloud) for it in inters) <= 4096 else None,
     )
-    fits = jax.tree.map(lambda a: a[: len(inters)], fit_superquadrics(pts, mask))
+    # the schema puts the table at z = 0 and every logged object rests on it
+    fits = jax.tree.map(lambda a: a[: len(inters)], fit_superquadrics(pts, mask, table=True))
     pri, obs, models, betas = build_inputs(inters, fits, prior, seed=seed)
     n = len(inters)
     batched = (_pad_to(pri, chunk), _pad_to(obs, chunk), _pad_to(models, chunk),
