@@ -2,13 +2,14 @@
 
 Synthetic pushes (vtcm_jax.synthetic: C = 100 sigma points, 2,048-point clouds, 64 x 64 images,
 50 steps of 0.1 s) are written as HDF5 logs (vtcm_jax.logs, untimed), then re-estimated by
-:func:`vtcm_jax.reestimate.reestimate` with the whole batch as one chunk: read and validate each
-file, one batched EMS fit of the initial clouds, host-side packing, one jitted, vmapped dual
-filter call (``reestimate._estimate_chunk``). The first call compiles; the second, on the same
-files, is the throughput figure (``interactions_per_s``). Stages are timed apart with the same
-functions: ``read_s`` (read_interaction + validate_cloud), ``fit_s`` (fit_superquadrics),
-``pack_s`` (build_inputs) and ``filter_s`` (the compiled ``_estimate_chunk``). Logs beyond
-``--unique`` are file copies of the first ones (writing is slow and not what is measured).
+:func:`vtcm_jax.reestimate.reestimate` with the whole batch as one chunk: read and validate
+each file, one batched EMS fit of the initial clouds (table prior), host-side packing, one
+jitted, vmapped dual filter call (``reestimate._estimate_chunk``). The first call compiles; the
+second, on the same files, is the throughput figure (``interactions_per_s``). Stages are timed
+apart with the same functions: ``read_s`` (read_interaction + validate_cloud), ``fit_s``
+(fit_superquadrics), ``pack_s`` (build_inputs) and ``filter_s`` (the compiled
+``_estimate_chunk``). Logs beyond ``--unique`` are file copies of the first ones (writing is
+slow and not what is measured).
 
 Reference in the same run, on the same machine's CPU: the NumPy loop filter
 (benchmarks/ref_filter_numpy.py, Python loops over sigma points) on ``--ref-interactions``
@@ -40,7 +41,8 @@ from vtcm_jax import filter as F  # noqa: E402
 from vtcm_jax import synthetic as S  # noqa: E402
 
 
-def write_logs(folder, model, obs, truth, n: int, *, pusher_radius: float) -> list[str]:
+def write_logs(folder, model, obs, truth, n: int, *,
+               pusher_radius: float = logs.DEFAULT_PUSHER_RADIUS) -> list[str]:
     """``n`` HDF5 logs: one per synthetic interaction, then copies of them (``syn{i:05d}.h5`` is
     interaction ``i % B``). The logged pusher is the contact path moved back by the pusher radius
     (re-estimation advances it again, reestimate.build_inputs)."""
@@ -61,7 +63,7 @@ def write_logs(folder, model, obs, truth, n: int, *, pusher_radius: float) -> li
             contact=m.pusher[i, 0], direction=d, speed=float(np.linalg.norm(vel)),
             duration=float(T * m.dt[i]), dt=float(m.dt[i]), images=o.vision[i].reshape(T, 64, 64),
             forces=o.touch[i], time=((np.arange(T) + 1) * m.dt[i]).astype(np.float32),
-            pusher=pusher)
+            pusher=pusher, pusher_radius=pusher_radius)
         paths.append(logs.write_interaction(os.path.join(folder, f"syn{i:05d}.h5"), inter))
     for i in range(B, n):
         paths.append(shutil.copyfile(paths[i % B], os.path.join(folder, f"syn{i:05d}.h5")))
@@ -78,8 +80,8 @@ def stages(b: Bench, paths, opts, params, repeats):
         validate_cloud(it.cloud, name="cloud")
     read_s = time.perf_counter() - t0
     pts, mask = pointcloud.pad_clouds([it.cloud for it in inters], capacity=4096)
-    t0 = time.perf_counter()  # compiled by the end-to-end calls already (same shapes)
-    fits = jax.block_until_ready(shape.fit_superquadrics(pts, mask))
+    t0 = time.perf_counter()  # compiled by the end-to-end calls already (same call)
+    fits = jax.block_until_ready(shape.fit_superquadrics(pts, mask, table=True))
     fit_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     pri, obs, models, _ = reestimate.build_inputs(inters, fits, reestimate.Prior("flat"))
@@ -105,8 +107,6 @@ def main(argv=None):
     ap.add_argument("--unique", type=int, default=100, help="distinct interactions written")
     ap.add_argument("--tmp", default=None, help="folder for the logs (default: a temporary one)")
     a = ap.parse_args(argv)
-    from vtcm_jax.sim.scene import PUSHER_RADIUS
-
     b = Bench("reestimate")
     params = F.default_params()
     opts = F.FilterOptions()
@@ -121,7 +121,7 @@ def main(argv=None):
                  interactions_per_s=1 / (ref_step_s * a.steps))
     with tempfile.TemporaryDirectory(dir=a.tmp) as tmp:
         t0 = time.perf_counter()
-        paths = write_logs(tmp, model, obs, truth, max(sizes), pusher_radius=PUSHER_RADIUS)
+        paths = write_logs(tmp, model, obs, truth, max(sizes))
         b.record(kind="logs", files=len(paths), unique=len(truth.mass),
                  write_s=time.perf_counter() - t0,
                  mb_per_file=os.path.getsize(paths[0]) / 1e6)
