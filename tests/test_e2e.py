@@ -47,6 +47,10 @@ def test_demo_writes_summary_figures_and_gp(demo):
         assert abs(o["final_mass_flat"] - o["gt_mass"]) < 0.25 * o["gt_mass"]
         assert o["prior_std"] > 0
     assert objs[0]["added"] and objs[0]["prior_mean"] == pytest.approx(0.5)  # A9
+    # the first object meets an empty GP, i.e. the flat prior, and both arms filter it with the
+    # same Monte-Carlo draws (common random numbers): the two estimates must agree (up to the
+    # float32 reassociation of a vmapped vs a single run)
+    assert objs[0]["final_mass_cm"] == pytest.approx(objs[0]["final_mass_flat"], rel=1e-3)
     assert len(doc["gp_mse_surprise"]) == len(doc["gp_mse_all"]) == 3
     assert 0 < doc["data_used_fraction"] <= 1
     assert np.isfinite(doc["mse_final_cm"]) and np.isfinite(doc["mse_final_flat"])

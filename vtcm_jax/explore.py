@@ -85,7 +85,9 @@ def lifelong(data: LoopData, order, key, params: F.FilterParams, *, alpha=ALPHA,
     n = order.shape[0]
     gp0 = cmgp.empty(capacity)
     bounds = cmgp.Bounds(noise=(NOISE_MIN, cmgp.Bounds().noise[1]))
-    keys = jax.random.split(key, n)
+    # one filter key per object, not per step: with the key of flat_baseline both arms filter
+    # each object with the same Monte-Carlo draws, so their difference is the prior's alone
+    keys = jax.random.split(key, n)[order]
 
     def body(carry, xs):
         gp_s, gp_all, seen = carry

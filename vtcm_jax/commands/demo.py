@@ -97,13 +97,14 @@ def run(args) -> int:
     opts = F.FilterOptions(n_sigma=args.sigma_points)
     cap = max(8, 1 << int(np.ceil(np.log2(n))))
     key = jax.random.PRNGKey(args.seed)
-    k_flat, k_loop, k_orders = jax.random.split(key, 3)
+    # the same filter key for both arms: common random numbers (explore.lifelong)
+    k_filter, k_orders = jax.random.split(key)
     with tqdm(total=2, desc="filter + lifelong CM-GP", unit="stage", file=sys.stderr) as bar:
-        flat = X.flat_baseline(prep.data, k_flat, params, options=opts)
+        flat = X.flat_baseline(prep.data, k_filter, params, options=opts)
         jax.block_until_ready(flat)
         bar.update()
         hist, gp_s, gp_all = X.lifelong(
-            prep.data, jnp.arange(n), k_loop, params, options=opts, capacity=cap
+            prep.data, jnp.arange(n), k_filter, params, options=opts, capacity=cap
         )
         jax.block_until_ready(hist)
         bar.update()
