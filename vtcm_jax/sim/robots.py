@@ -474,30 +474,8 @@ def depth_images(rs: RobotScene, qpos, cams) -> np.ndarray:
     :data:`vtcm_jax.sim.scene.RAY_GROUPS` (object, table, pad; never the robots)."""
     import mujoco
 
-    from vtcm_jax import camera as cam_mod
-
-    m = rs.model
-    d = mujoco.MjData(m)
-    qpos = np.asarray(qpos, np.float64)
-    if isinstance(cams, cam_mod.Camera):
-        cams = [cams] * len(qpos)
-    groups = np.asarray(scene.RAY_GROUPS, np.uint8)
-    out, last = None, None
-    for f, (q, cam) in enumerate(zip(qpos, cams, strict=True)):
-        if cam is not last:
-            origin, rays, zs = rollout._camera_rays(cam)
-            n = len(rays)
-            gid, dist = np.zeros(n, np.int32), np.zeros(n, np.float64)
-            last = cam
-        if out is None:
-            out = np.zeros((len(qpos), cam.height, cam.width), np.float32)
-        d.qpos[:] = q
-        mujoco.mj_kinematics(m, d)
-        mujoco.mj_multiRay(m, d, origin, rays.reshape(-1), groups, 1, -1, gid, dist, None, n,
-                           1e3)
-        hit = (gid == rs.shape_geom) & (dist > 0)
-        out[f] = np.where(hit, dist * zs, 0.0).reshape(cam.height, cam.width)
-    return out
+    return rollout.ray_depth(rs.model, mujoco.MjData(rs.model), rs.shape_geom, qpos, cams,
+                             scene.RAY_GROUPS)
 
 
 _SCENES: dict = {}  # the last few compiled scenes, by object spec

@@ -282,19 +282,20 @@ def _camera_rays(cam: cam_mod.Camera):
             rays @ np.asarray(cam.R_cw, np.float64)[2])
 
 
-def depth_images_cpu(group: SimGroup, i: int, qpos, cams: list) -> np.ndarray:
-    """Depth images ``[F, H, W]`` (float32, m, 0 off the object) of object ``i`` by CPU MuJoCo:
-    frame f puts the true-shape scene at ``qpos[f] [7]``, runs ``mj_kinematics`` and casts the
-    pixel rays of ``cams[f]`` (a list of Cameras, or one for every frame) with
-    ``mj_multiRay``. Host-side: the frames are a Python loop, the pixels one C call each."""
+def ray_depth(m, d, shape_geom: int, qpos, cams, groups=None) -> np.ndarray:
+    """Camera-frame depth ``[F, H, W]`` (float32, m, 0 where the first hit is not geom
+    ``shape_geom``) of the CPU MuJoCo model ``m`` (data ``d``) at the states ``qpos [F, nq]``:
+    ``mj_kinematics``, then ``mj_multiRay`` through the pixel centres of ``cams`` (a list of F
+    Cameras, or one for every frame) seeing the geom ``groups`` (default: the scene's ray
+    groups). Host-side: the frames are a Python loop, the pixels one C call each."""
     import mujoco
 
-    m, d, shape = group.render_model(i)
     qpos = np.asarray(qpos, np.float64)
     if len(qpos) == 0:
-        raise ValueError("depth_images_cpu needs at least one frame")
+        raise ValueError("ray_depth needs at least one frame")
     if isinstance(cams, cam_mod.Camera):
         cams = [cams] * len(qpos)
+    groups = _RAY_GROUPS if groups is None else np.asarray(groups, np.uint8)
     out = None
     last = None
     for f, (q, cam) in enumerate(zip(qpos, cams, strict=True)):
@@ -307,11 +308,18 @@ def depth_images_cpu(group: SimGroup, i: int, qpos, cams: list) -> np.ndarray:
             out = np.zeros((len(qpos), cam.height, cam.width), np.float32)
         d.qpos[:] = q
         mujoco.mj_kinematics(m, d)
-        mujoco.mj_multiRay(m, d, origin, rays.reshape(-1), _RAY_GROUPS, 1, -1, gid, dist, None,
+        mujoco.mj_multiRay(m, d, origin, rays.reshape(-1), groups, 1, -1, gid, dist, None,
                            n, 1e3)
-        out[f] = np.where((gid == shape) & (dist > 0), dist * zs, 0.0).reshape(cam.height,
-                                                                                 cam.width)
+        hit = (gid == shape_geom) & (dist > 0)
+        out[f] = np.where(hit, dist * zs, 0.0).reshape(cam.height, cam.width)
     return out
+
+
+def depth_images_cpu(group: SimGroup, i: int, qpos, cams: list) -> np.ndarray:
+    """Depth images ``[F, H, W]`` (float32, m, 0 off the object) of object ``i`` by CPU MuJoCo:
+    frame f puts the true-shape scene at ``qpos[f] [7]`` (:func:`ray_depth`)."""
+    m, d, shape = group.render_model(i)
+    return ray_depth(m, d, shape, qpos, cams)
 
 
 def _use_mjx(group: SimGroup, obj, method: str) -> bool:
