@@ -273,7 +273,7 @@ def everyday() -> list[ObjectSpec]:
         trimesh.creation.cylinder(0.04, 0.10, sections=24).vertices,
         trimesh.creation.box((0.012, 0.02, 0.06)).vertices + [0.048, 0.0, 0.0]])
     apple = trimesh.creation.icosphere(2, 0.038).vertices * [1.0, 1.0, 0.92]
-    soap = trimesh.creation.capsule(0.06, 0.015, count=[12, 12]).vertices  # along z
+    soap = trimesh.creation.capsule(0.06, 0.015, count=[10, 10]).vertices  # along z; <= 24 walls
     soap = soap[:, [2, 0, 1]] * [1.0, 2.0, 1.0]  # lying down, widened to a bar
     return [
         _mesh("mug", mug, 0.35, 0.35),
