@@ -141,7 +141,8 @@ down by vertical friction, +13 % sliding force); impratio 10 (less soft-friction
 * Prisms and meshes: the analytic model pushes the fitted superellipse (beta), MJX walls traced
   along the true polygon or mesh section; the contact is projected radially onto the
   superellipse for the analytic model ("contact_shift_mm" in the JSON: up to 1.6 mm for the
-  hexagon, whose superellipse fit is a circle between its apothem and circumradius). Through the centre this changes nothing.
+  hexagon, whose superellipse fit is a circle between its apothem and circumradius). Through
+  the centre this changes nothing.
 """
 
 
