@@ -40,7 +40,7 @@ NOISE_MIN = 1e-2  # lower bound of sigma_n^2 / s_y^2
 class LoopData(NamedTuple):
     """Per-object inputs of the loop, batched over objects on axis 0 (natural order)."""
 
-    beta: jax.Array  # [n, 5] fitted superquadrics, duality representatives (the GP's inputs)
+    beta: jax.Array  # [n, 5] fitted superquadrics (the GP sees superquadric.canonical of them)
     gt_mass: jax.Array  # [n] kg (for evaluation only; the loop never reads it)
     model: InteractionModel  # [n] process/observation-model inputs
     obs: F.Observations  # [n] observations of the push
@@ -88,11 +88,14 @@ def lifelong(data: LoopData, order, key, params: F.FilterParams, *, alpha=ALPHA,
     # one filter key per object, not per step: with the key of flat_baseline both arms filter
     # each object with the same Monte-Carlo draws, so their difference is the prior's alone
     keys = jax.random.split(key, n)[order]
+    # the GP's inputs: one representative per shape (a square fitted as a diamond would look
+    # like a new shape to the GP and get its twin's mass with false confidence)
+    gp_beta = canonical(data.beta)
 
     def body(carry, xs):
         gp_s, gp_all, seen = carry
         i, k = xs
-        beta = data.beta[i]
+        beta = gp_beta[i]
         mean0, var0 = cmgp._predict(gp_s, beta[None], True, PRIOR_STD_MIN, cmgp.M_MIN)
         mean0, var0 = mean0[0], var0[0]
         take = lambda tree: jax.tree.map(lambda a: a[i], tree)
@@ -109,8 +112,8 @@ def lifelong(data: LoopData, order, key, params: F.FilterParams, *, alpha=ALPHA,
         seen = seen + 1
         out = dict(prior_mean=mean0, prior_var=var0, mass_mean=res.means[:, 3],
                    mass_var=res.covs[:, 3, 3], surprise=s, added=added,
-                   gp_mse_surprise=_gp_mse(gp_s, data.beta, data.gt_mass),
-                   gp_mse_all=_gp_mse(gp_all, data.beta, data.gt_mass),
+                   gp_mse_surprise=_gp_mse(gp_s, gp_beta, data.gt_mass),
+                   gp_mse_all=_gp_mse(gp_all, gp_beta, data.gt_mass),
                    data_used=gp_s.n / seen)
         return (gp_s, gp_all, seen), out
 
@@ -199,25 +202,33 @@ def _initial_clouds(specs, pose0s, key, n_points: int, sigma_depth: float = 0.0)
     return clouds
 
 
-def choose_push(fit_beta, pose0, key, n_candidates: int = 64, n_best: int = 4):
-    """The push affordance on the *fitted* superquadric: one of the ``n_best`` most stable of
-    ``n_candidates`` boundary pushes along the inward normal, chosen at random (seeded).
+def choose_pushes(fit_beta, pose0, keys, n_candidates: int = 64, n_best: int = 4):
+    """The push affordance on each *fitted* superquadric ``fit_beta [B, 5]`` at ``pose0 [B, 3]``:
+    one of the ``n_best`` most stable of ``n_candidates`` boundary pushes along the inward
+    normal, chosen at random with ``keys [B]``.
 
     Stable (project choice; the paper does not say how it picks): the push line passes near the
     centre (moment arm, in units of the smaller semi-axis) and the boundary is flat there (the
     normal's turn between the neighbouring candidates, rad), so the finger neither pivots the
-    object hard nor slides off a corner. Returns (contact [2], direction [2]), world frame.
+    object hard nor slides off a corner. Returns (contacts [B, 2], unit directions [B, 2]),
+    world frame.
     """
     from vtcm_jax import push as push_model
 
-    pts, dirs = push_model.candidate_pushes(jnp.asarray(fit_beta), jnp.asarray(pose0), n_candidates)
-    pts, dirs = np.asarray(pts, np.float64), np.asarray(dirs, np.float64)
-    r = pts - np.asarray(pose0, np.float64)[:2]
-    arm = np.abs(r[:, 0] * dirs[:, 1] - r[:, 1] * dirs[:, 0]) / max(min(fit_beta[2:4]), 1e-6)
-    turn = np.arccos(np.clip(np.sum(np.roll(dirs, 1, 0) * np.roll(dirs, -1, 0), 1), -1.0, 1.0))
-    best = np.argsort(arm + turn, kind="stable")[:n_best]
-    j = int(best[int(jax.random.randint(key, (), 0, n_best))])
-    return pts[j], dirs[j]
+    beta = jnp.asarray(fit_beta, jnp.float32)
+    pose = jnp.asarray(pose0, jnp.float32)
+    pts, dirs = jax.vmap(push_model.candidate_pushes, (0, 0, None))(beta, pose, n_candidates)
+    pts, dirs = np.asarray(pts, np.float64), np.asarray(dirs, np.float64)  # [B, n, 2]
+    r = pts - np.asarray(pose, np.float64)[:, None, :2]
+    half = np.maximum(np.min(np.asarray(beta)[:, 2:4], 1), 1e-6)[:, None]
+    arm = np.abs(r[..., 0] * dirs[..., 1] - r[..., 1] * dirs[..., 0]) / half
+    cos = np.sum(np.roll(dirs, 1, 1) * np.roll(dirs, -1, 1), -1)
+    score = arm + np.arccos(np.clip(cos, -1.0, 1.0))
+    best = np.argsort(score, axis=1, kind="stable")[:, :n_best]
+    pick = np.asarray(jax.vmap(lambda k: jax.random.randint(k, (), 0, n_best))(keys))
+    j = best[np.arange(len(best)), pick]
+    d = dirs[np.arange(len(j)), j]
+    return pts[np.arange(len(j)), j], d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
 def prepare(specs, *, seed: int = 0, n_points: int = 2048, sigma_force: float = 0.3,
@@ -245,10 +256,9 @@ def prepare(specs, *, seed: int = 0, n_points: int = 2048, sigma_force: float = 
     betas = np.asarray(fits.beta)
     fit_pose = np.stack([np.asarray(fits.translation)[:, 0], np.asarray(fits.translation)[:, 1],
                          np.asarray(fits.yaw)], 1).astype(np.float32)
-    pushes = []
-    for i in range(len(specs)):
-        c, d = choose_push(betas[i], fit_pose[i], jax.random.fold_in(k_push, i))
-        pushes.append(dataset.Push(i, 0, pose0s[i], c, d / np.linalg.norm(d)))
+    keys = jax.vmap(lambda i: jax.random.fold_in(k_push, i))(jnp.arange(len(specs)))
+    cs, ds = choose_pushes(betas, fit_pose, keys)
+    pushes = [dataset.Push(i, 0, pose0s[i], cs[i], ds[i]) for i in range(len(specs))]
     records = [None] * len(specs)
     for p, inter in dataset.run_pushes(specs, pushes, key=k_sim, sigma_force=sigma_force,
                                        sigma_depth=sigma_depth, batch=min(32, len(specs)),
@@ -260,10 +270,7 @@ def prepare(specs, *, seed: int = 0, n_points: int = 2048, sigma_force: float = 
         models.append(model_from_log(it, betas[i], fit_pose[i], cloud, cmask))
         obss.append(F.make_observations(it.images, it.forces))
     stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)
-    # the GP's inputs: one representative per shape (a square fitted as a diamond would look
-    # like a new shape to the GP and get its twin's mass with false confidence)
-    data = LoopData(canonical(jnp.asarray(betas)),
-                    jnp.asarray([s.mass for s in specs], jnp.float32),
+    data = LoopData(jnp.asarray(betas), jnp.asarray([s.mass for s in specs], jnp.float32),
                     stack(models), stack(obss), jnp.asarray(fit_pose))
     return Prepared(data, [s.name for s in specs], fits,
                     np.stack([it.poses for it in records]), float(records[0].dt))

@@ -19,7 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from vtcm_jax import cmgp
-from vtcm_jax.errors import InputError
+from vtcm_jax.errors import InputError, as_finite_array
+from vtcm_jax.superquadric import canonical
 
 FORMS = ("mahalanobis", "literal", "nll")
 ALPHA = 1.0
@@ -55,8 +56,10 @@ def update(model: cmgp.Model, beta, mu_h, *, alpha: float = ALPHA, form: str = "
 
     Scores ``mu_h`` against the model's prior at ``beta``; if it is surprising (or the dataset is
     empty) inserts ``(beta, mu_h)`` and refits. Returns ``(model, score, added)``. Host-level: the
-    refit runs only when the point is added.
+    refit runs only when the point is added. The GP sees ``superquadric.canonical(beta)``, as in
+    :func:`vtcm_jax.explore.lifelong`.
     """
+    beta = canonical(jnp.asarray(as_finite_array(beta, "beta", shape=(cmgp.D,))))
     mu_0, var_0 = cmgp.predict(model, beta)
     score = surprise(mu_h, mu_0, var_0, form=form)
     added = bool(should_add(score, model.n, alpha=alpha))
