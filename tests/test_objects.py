@@ -138,3 +138,10 @@ def test_spec_types_and_mesh_file(tmp_path):
         (tmp_path / "junk.stl").write_text("not a mesh")
         O.parse_spec({"objects": [{"name": "j", "shape": {"type": "mesh", "path": "junk.stl"},
                                    "mass": 0.1}]}, str(tmp_path))
+
+
+def test_flat_mesh_file_is_rejected_naming_the_field(tmp_path):
+    (tmp_path / "flat.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 1 1 0\nf 1 2 3\nf 2 4 3\n")
+    spec = {"objects": [{"name": "a", "shape": {"type": "mesh", "path": "flat.obj"}, "mass": 0.3}]}
+    with pytest.raises(InputError, match=r"objects\[0\]\.shape\.path: .*flat"):
+        O.parse_spec(spec, str(tmp_path))

@@ -147,11 +147,15 @@ def _hull2d(p: np.ndarray) -> np.ndarray:
     return np.array(half(p) + half(p[::-1]))
 
 
-def _from_vertices(name, kind, verts, mass, friction, key) -> ObjectSpec:
+def _from_vertices(name, kind, verts, mass, friction, key, where=None) -> ObjectSpec:
     """Mesh object: centre the convex hull at its COM, footprint = hull section at the COM."""
     import trimesh
 
-    hull = trimesh.Trimesh(np.asarray(verts, dtype=np.float64)).convex_hull
+    v = np.asarray(verts, dtype=np.float64)
+    sv = np.linalg.svd(v - v.mean(0), compute_uv=False) if len(v) >= 4 else np.zeros(3)
+    if sv[-1] <= 1e-6 * max(sv[0], 1e-12):  # a flat or degenerate mesh has no volume
+        raise InputError(f"{where or name}: the mesh is flat or degenerate (no volume)")
+    hull = trimesh.Trimesh(v).convex_hull
     v = np.asarray(hull.vertices) - hull.center_mass
     sec = hull.section(plane_origin=hull.center_mass, plane_normal=[0, 0, 1])
     if sec is None:
@@ -385,7 +389,7 @@ def mesh_from_file(name, path, mass, friction=MU_TABLE, *, scale=1.0, where="pat
         import hashlib
 
         key = "file:" + hashlib.sha1(f.read()).hexdigest()[:16] + f":{scale}"
-    return _from_vertices(name, "mesh", v, mass, friction, key)
+    return _from_vertices(name, "mesh", v, mass, friction, key, where=where)
 
 
 def load_objects(arg: str) -> list[ObjectSpec]:
