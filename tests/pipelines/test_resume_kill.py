@@ -90,6 +90,7 @@ def test_sigkill_then_resume_is_bit_for_bit(setup):
         time.sleep(0.02)
     p.wait(timeout=60)
     assert p.returncode == -signal.SIGKILL, "the run ended before it could be killed"
+    assert workers, "the killed run had started no reader process, so orphans go untested"
     t0 = time.time()  # the readers notice their parent is gone and end
     while any(_alive(w) for w in workers) and time.time() - t0 < 10:
         time.sleep(0.1)

@@ -22,7 +22,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-import trimesh
 from jax.scipy.special import gammaln
 
 EPS_MIN = 0.1  # smaller exponents overflow in float32 even in log space (METHOD.md Sec. 1)
@@ -325,6 +324,7 @@ def to_mesh(beta, rotation=None, translation=None, *, n_eta: int = 48, n_omega: 
 
     Host-side (NumPy) helper, not for jit. ``beta`` is ``(eps1, eps2, ax, ay, az)``.
     """
+    import trimesh  # 0.8 s of import: loaded only when a mesh is made, not by every command
 
     beta = np.asarray(beta, dtype=np.float64)
     eta = np.linspace(-np.pi / 2, np.pi / 2, n_eta)[1:-1]

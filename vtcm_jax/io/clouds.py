@@ -11,7 +11,6 @@ import os
 import warnings
 
 import numpy as np
-import trimesh
 
 from vtcm_jax.errors import InputError
 from vtcm_jax.geometry.camera import backproject_depth
@@ -149,6 +148,7 @@ def _load_text(path: str) -> np.ndarray:
 
 
 def _load_trimesh(path: str) -> np.ndarray:
+    import trimesh  # 0.8 s of import: loaded only for mesh formats, not for .npy/.xyz clouds
 
     try:
         geom = trimesh.load(path)
