@@ -78,9 +78,8 @@ def main(argv=None):
         m0 = _padded(X, y)
         c_fit, r_fit = b.time_jax(lambda m: cmgp.refit(m), m0, repeats=reps)
         m = cmgp.refit(m0)
-        c_pred, r_pred = b.time_jax(lambda m, q: cmgp.api._predict(m, q, True, cmgp.SIGMA_MIN,
-                                                               cmgp.M_MIN),
-                                    m, jnp.asarray(Xq, jnp.float32), repeats=reps)
+        c_pred, r_pred = b.time_jax(cmgp.gp.predict, m, jnp.asarray(Xq, jnp.float32),
+                                    repeats=reps)
         Xs = (X - X.mean(0)) / X.std(0)
         sk_fit = b.time_host(_sklearn, Xs, y, 8, repeats=max(1, reps // 2))
         g = _sklearn(Xs, y, 8)

@@ -105,7 +105,7 @@ def kernel_shape(b, size, gpu):
 
 
 def kernel_cmgp(b, size, gpu):
-    """CM-GP predict (cmgp.api._predict) at Q query shapes, 64-row buffers.
+    """CM-GP predict (cmgp.gp.predict) at Q query shapes, 64-row buffers.
 
     Bytes: the buffers read once (X 64 x 5, y, mask, standardisation: about 1.6 kB), the
     queries (20 B each), the outputs (mean and variance, 8 B each) and the cross-kernel
@@ -119,7 +119,7 @@ def kernel_cmgp(b, size, gpu):
     X, y = _data(64, seed=64)
     m = cmgp.refit(_padded(X, y))
     Xq = jnp.asarray(_data(Q, seed=99)[0], jnp.float32)
-    fn = lambda m, q: cmgp.api._predict(m, q, True, cmgp.SIGMA_MIN, cmgp.M_MIN)
+    fn = cmgp.gp.predict
     c_s, r_s = b.time_jax(fn, m, Xq, repeats=5)
     return dict(kernel="CM-GP predict", size=f"Q={Q} n=64", compile_s=c_s, run_s=r_s,
                 items_per_s=Q / r_s, item="queries", bytes=64 * 25 * F32 + Q * (20 + 8 + 512),

@@ -3,6 +3,7 @@ the flat prior of an empty dataset (A9) and boundary validation."""
 
 from __future__ import annotations
 
+import functools
 import warnings
 
 import jax
@@ -205,30 +206,30 @@ def test_one_object_keeps_default_hyperparameters_closed_form():
     np.testing.assert_allclose(var, [near, 0.0625 * 1.1], rtol=1e-5)
 
 
-def _population(rng, n, spread):
-    """Random canonical shapes and masses whose ln has std ``spread`` across shapes, half of
-    its variance explained by ln volume (a household-like population)."""
-    from vtcm_jax.geometry import superquadric as sq
+@functools.cache
+def _set_table(name):
+    """Canonical true shapes ``[n, 5]`` and masses ``[n]`` (kg) of a built-in object set."""
+    from vtcm_jax.geometry.superquadric import canonical
+    from vtcm_jax.sim.sets import load_objects
 
-    e = rng.uniform(0.1, 1.9, (n, 2))
-    ax = np.sort(rng.uniform(0.02, 0.08, (n, 2)), 1)[:, ::-1]
-    X = np.concatenate([e, ax, rng.uniform(0.02, 0.06, (n, 1))], 1)
-    lv = np.log(np.asarray(jax.vmap(sq.volume)(jnp.asarray(X, jnp.float32)), np.float64))
-    lv = (lv - np.log(2e-4)) / 1.0  # ln volume of these shapes: mean ~ln 2e-4 m^3, std ~1
-    return X, 0.3 * np.exp(spread * (np.sqrt(0.5) * lv + np.sqrt(0.5) * rng.normal(size=n)))
+    objs = load_objects(name)
+    X = np.asarray(canonical(jnp.asarray(np.stack([o.beta for o in objs]), jnp.float32)))
+    return X, np.asarray([o.mass for o in objs])
 
 
-def _z2(n, calibrated, trials=160, spread=0.7, seed=0):
-    """Mean z^2 of a held-out mass under GPs fitted on n objects (vmapped over trials)."""
+def _z2(n, calibrated, set_name, trials=160, seed=0):
+    """Mean z^2 of a held-out object's mass under GPs fitted on n other objects of a built-in
+    set (random draws without replacement; vmapped over trials)."""
     rng = np.random.default_rng(seed)
+    X_all, y_all = _set_table(set_name)
     cap = 4
     Xs, ys, Xq, yq = [], [], [], []
     for _ in range(trials):
-        X, y = _population(rng, n + 1, spread)
-        Xs.append(np.pad(X[:n], ((0, cap - n), (0, 0))))
-        ys.append(np.pad(y[:n], (0, cap - n)))
-        Xq.append(X[n])
-        yq.append(y[n])
+        idx = rng.choice(len(y_all), n + 1, replace=False)
+        Xs.append(np.pad(X_all[idx[:n]], ((0, cap - n), (0, 0))))
+        ys.append(np.pad(y_all[idx[:n]], (0, cap - n)))
+        Xq.append(X_all[idx[n]])
+        yq.append(y_all[idx[n]])
     m0 = cmgp.empty(cap, calibrated=calibrated)
     mb = jax.tree.map(lambda a: jnp.broadcast_to(a, (trials,) + a.shape), m0)
     mb = mb._replace(X=jnp.asarray(np.stack(Xs), m0.X.dtype),
@@ -239,15 +240,32 @@ def _z2(n, calibrated, trials=160, spread=0.7, seed=0):
     return float(np.mean((np.asarray(yq) - np.asarray(mu)) ** 2 / np.asarray(var)))
 
 
+@pytest.mark.parametrize("set_name", ["paper30", "household"])
 @pytest.mark.parametrize("n", [1, 2, 3])
-def test_calibrated_gp_is_honest_at_small_n(n):
-    """With 1-3 objects from a population whose ln-mass spread matches the hyperprior's median
-    (0.7), a held-out object's mass has mean z^2 in [0.5, 2] under the prediction."""
-    z2 = _z2(n, calibrated=True)
-    print(f"n = {n}: mean z^2 = {z2:.2f}")
+def test_calibrated_gp_is_honest_at_small_n(n, set_name):
+    """Fitted on 1-3 objects of a built-in set (neither set was made for the model), the GP's
+    prediction of another object's mass has mean z^2 in [0.5, 2]."""
+    z2 = _z2(n, calibrated=True, set_name=set_name)
+    print(f"{set_name}, n = {n}: mean z^2 = {z2:.2f}")
     assert 0.5 <= z2 <= 2.0
+
+
+def test_calibrated_gp_is_the_flat_prior_far_from_data():
+    """The calibrated GP's prior is A9's flat prior: with no data, and far from the one object
+    it has seen, it predicts N(0.5, 0.25^2); at the object it moves halfway to its mass
+    (c = sigma_n^2 = 0.0625 / 2, the hyperprior's modes, closed form)."""
+    x = np.array([1.0, 1.0, 0.05, 0.04, 0.03])
+    far = np.array([0.1, 1.9, 0.5, 0.4, 0.002])
+    mu, var = cmgp.predict(cmgp.empty(), far)
+    np.testing.assert_allclose([mu, var], [0.5, 0.0625], rtol=1e-6)
+    m = cmgp.fit(x[None], np.array([0.9]))
+    mu, var = cmgp.predict(m, np.stack([x, far]))
+    v = cmgp.PRIOR_VAR / 2
+    # at x: k* = c, so mean 0.5 + c / (c + s_n^2) (0.9 - 0.5), variance c - c^2 / 2v + s_n^2
+    np.testing.assert_allclose(mu, [0.5 + 0.5 * 0.4, 0.5], rtol=1e-5)
+    np.testing.assert_allclose(var, [v - v / 2 + v, 2 * v], rtol=1e-4)
 
 
 def test_plain_gp_is_overconfident_at_one_object():
     """Negative control: the plain A8 model, fitted on one object, is far too confident."""
-    assert _z2(1, calibrated=False) > 4.0
+    assert _z2(1, calibrated=False, set_name="paper30") > 4.0

@@ -74,8 +74,8 @@ def register(subparsers) -> None:
     p.add_argument("--alpha", type=float, default=None,
                    help="surprise threshold (default: the documented sweep's choice)")
     p.add_argument("--cm-gp", default="calibrated", choices=("calibrated", "plain"),
-                   help="CM-GP model: calibrated (log density, hyperpriors, GLS mean; default) "
-                        "or plain (the A8 model)")
+                   help="CM-GP model: calibrated (mass in kg, the flat prior as the GP's prior, "
+                        "hyperpriors; default) or plain (the A8 model)")
     p.add_argument("--mass-update", default="conjugate", choices=("conjugate", "liu-west"),
                    help="filter mass update: conjugate (Rao-Blackwellised, default) or liu-west")
     p.add_argument(

@@ -21,8 +21,11 @@ from vtcm_jax.cmgp.gp import DEFAULT_BOUNDS as DEFAULT_BOUNDS
 from vtcm_jax.cmgp.gp import DEFAULT_HYPERPRIOR as DEFAULT_HYPERPRIOR
 from vtcm_jax.cmgp.gp import FEATURE_SCALE as FEATURE_SCALE
 from vtcm_jax.cmgp.gp import LENGTH_MIN as LENGTH_MIN
+from vtcm_jax.cmgp.gp import LOG_HYPERPRIOR as LOG_HYPERPRIOR
 from vtcm_jax.cmgp.gp import LS_STEPS as LS_STEPS
 from vtcm_jax.cmgp.gp import M_MIN as M_MIN
+from vtcm_jax.cmgp.gp import MIN_FIT as MIN_FIT
+from vtcm_jax.cmgp.gp import POPULATION_SPLIT as POPULATION_SPLIT
 from vtcm_jax.cmgp.gp import PRIOR_MEAN as PRIOR_MEAN
 from vtcm_jax.cmgp.gp import PRIOR_STD as PRIOR_STD
 from vtcm_jax.cmgp.gp import PRIOR_VAR as PRIOR_VAR

@@ -15,7 +15,6 @@ from vtcm_jax.cmgp import gp
 from vtcm_jax.cmgp.gp import (
     CAPACITY,
     DEFAULT_BOUNDS,
-    DEFAULT_HYPERPRIOR,
     M_MIN,
     SIGMA_MIN,
     Bounds,
@@ -58,7 +57,7 @@ def refit(model: Model, *, key=None, bounds: Bounds = DEFAULT_BOUNDS, n_steps: i
 
 def fit(X, y, *, key=None, capacity: int = CAPACITY, calibrated: bool = True,
         additive: bool = False, log_mass: bool = False, shared_length: bool = False,
-        bounds: Bounds = DEFAULT_BOUNDS, hyperprior: HyperPrior = DEFAULT_HYPERPRIOR,
+        bounds: Bounds = DEFAULT_BOUNDS, hyperprior: HyperPrior | None = None,
         n_steps: int = 30) -> Model:
     """Fit a CM-GP to shapes ``X [n, 5]`` and masses ``y [n]`` (kg); ``n <= capacity``.
 

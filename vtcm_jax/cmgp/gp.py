@@ -34,27 +34,34 @@ Empty dataset (**A9**): the paper's flat prior ``N(0.5, 0.25^2)`` kg (variance 0
 
 **Calibrated model** (default, ``calibrated=True``; ``calibrated=False`` is the plain A8 model
 above, equal to scikit-learn's). A prior fitted on one to three objects must not be confident,
-so the default differs in four documented ways:
+and seeing one object must not make the prior of an unrelated shape worse than seeing none, so
+the default is a hierarchical model whose prior, before any data, *is* the flat prior of A9:
 
-* the target is ``log y`` (masses are positive and vary by factors, so errors are relative);
-  predictions are its log-normal moments. Option ``volume_mean=True`` models the log apparent
-  density ``log(y / V(beta))`` instead (mass = density x volume); it extrapolates badly where
-  large objects are light packaging, so it is not the default;
+* the target is mass in kg, the unit in which the filter's Gaussian prior and its error are
+  measured (option ``log_mass=True`` models ``log y`` and returns log-normal moments; positive
+  by construction, but at small n its mean and variance inflate by ``exp(var)`` factors);
 * inputs are ``(eps1, eps2, ln ax, ln ay, ln az)`` on fixed scales (0.5, about their spread
   over everyday objects) and targets are not rescaled by their sample std: both are
   ill-defined for n < 3, and in natural units the hyper-parameters can carry a prior;
-* the hyper-parameters are MAP estimates under log-normal hyperpriors (:class:`HyperPrior`):
-  the variance ``c`` of ln mass between unrelated shapes (median 0.5, i.e. a factor e^0.7;
-  log-sd 0.5; pushable household objects of 10 g to 1.5 kg span a ln-range of about 5), the
-  length scales (median 1 in the fixed units, log-sd 1, bounded below by the fit's
-  resolution, ``LENGTH_MIN``) and the noise (median 0.1, a ln-std of 0.3: the filter's final
-  estimates carry 3-10 %, and in a home one shape holds different fills and materials, a full
-  and an empty jar; log-sd 1.5);
-* the constant mean is estimated by generalised least squares with a vague prior and its
-  uncertainty added to the predictive variance (Rasmussen & Williams 2006, Sec. 2.7, eq. 2.42),
-  so one object gives a prior about twice as wide (in ln mass) as the population spread.
+* the mean function is A9's 0.5 kg, and A9's variance 0.0625 kg^2 (:data:`PRIOR_VAR`) is
+  split equally, for want of knowing better (:data:`POPULATION_SPLIT`), into the variance
+  that shape explains (the kernel amplitude ``c``) and the variance it cannot explain (the
+  white noise ``sigma_n^2``: fills and materials; the filter's final estimates add 3-10 %).
+  So with no data, or far from it, the prediction is N(0.5, 0.25^2);
+* ``c`` and ``sigma_n^2`` are MAP estimates under log-normal hyperpriors (:class:`HyperPrior`)
+  with those medians (log-sd 0.5 and 1.5); the length scales have median 1 in the fixed units
+  (log-sd 1), bounded below by the fit's resolution (``LENGTH_MIN``);
+* the hyper-parameters are fitted from :data:`MIN_FIT` = 4 objects on and kept at the
+  hyperprior's modes before: from 2-3 masses their MAP estimates shrink ``c`` and
+  ``sigma_n^2`` at random, and the GP turns overconfident (mean z^2 of a held-out object of
+  paper30 up to 2.5 at n = 2-3, against 1.3-1.5 with the modes; ``tests/cmgp``).
 
-With one object, the hyper-parameters are the hyperprior's modes (not fitted).
+The log-mass variant (``log_mass=True``) has a constant mean estimated by generalised least
+squares with a vague prior, its uncertainty added to the predictive variance (Rasmussen &
+Williams 2006, Sec. 2.7, eq. 2.42), and ln-unit hyperpriors (:data:`LOG_HYPERPRIOR`: ``c``
+median 0.5, a factor e^0.7 between unrelated shapes, since pushable household objects of 10 g
+to 1.5 kg span a ln-range of about 5; noise median 0.1). Its prior at n = 1-3 is honest but
+about twice as wide as A9's, so the filter starts from less than the flat prior gives it.
 """
 
 from __future__ import annotations
@@ -95,16 +102,22 @@ class Bounds(NamedTuple):
 DEFAULT_BOUNDS = Bounds()
 
 
+# A9's variance split into (shape-explained c, unexplained sigma_n^2), kg^2
+POPULATION_SPLIT = (PRIOR_VAR / 2, PRIOR_VAR / 2)
+MIN_FIT = 4  # objects from which the calibrated model's hyper-parameters are fitted
+
+
 class HyperPrior(NamedTuple):
     """Gaussian priors ``(mean, std)`` on ``log c``, ``log l_d`` and ``log sigma_n^2``
     (natural units of the target; see the module docstring for their sources)."""
 
-    log_amp: tuple[float, float] = (float(np.log(0.5)), 0.5)
+    log_amp: tuple[float, float] = (float(np.log(POPULATION_SPLIT[0])), 0.5)
     log_length: tuple[float, float] = (0.0, 1.0)
-    log_noise: tuple[float, float] = (float(np.log(0.1)), 1.5)
+    log_noise: tuple[float, float] = (float(np.log(POPULATION_SPLIT[1])), 1.5)
 
 
-DEFAULT_HYPERPRIOR = HyperPrior()
+DEFAULT_HYPERPRIOR = HyperPrior()  # the calibrated model in kg
+LOG_HYPERPRIOR = HyperPrior((float(np.log(0.5)), 0.5), (0.0, 1.0), (float(np.log(0.1)), 1.5))
 
 
 class Model(NamedTuple):
@@ -126,6 +139,8 @@ class Model(NamedTuple):
     natural: jax.Array  # [] bool: fixed feature scales, log semi-axes, unscaled targets
     gls_mean: jax.Array  # [] bool: GLS constant mean with its variance added (R&W eq. 2.42)
     hyper: jax.Array  # [3, 2] (mean, std) of the log-normal hyperpriors; std 0 = none (MLE)
+    mean_prior: jax.Array  # [2] (mean, variance) of the constant mean, raw target units:
+    #                        variance 0 = known (the mean function), inf = vague GLS (eq. 2.42)
 
     @property
     def n(self) -> jax.Array:
@@ -139,18 +154,24 @@ def _float():
 
 def empty(capacity: int = CAPACITY, *, calibrated: bool = True, additive: bool = False,
           log_mass: bool = False, volume_mean: bool = False,
-          hyperprior: HyperPrior = DEFAULT_HYPERPRIOR) -> Model:
+          hyperprior: HyperPrior | None = None) -> Model:
     """An empty model of fixed ``capacity``; predicts the flat prior N(0.5, 0.25^2) (A9).
 
-    ``calibrated`` (default) selects the calibrated model of the module docstring (log density,
-    natural units, MAP under ``hyperprior``, GLS mean); ``False`` the plain A8 model, where
-    ``log_mass`` picks a GP on log mass instead of mass. ``volume_mean`` models the log
-    apparent density ``log(y / V(beta))``.
+    ``calibrated`` (default) selects the calibrated model of the module docstring (mass in kg,
+    natural units, A9 as the GP's prior, MAP under ``hyperprior``); ``False`` the plain A8
+    model. ``log_mass`` models log mass instead (calibrated: with :data:`LOG_HYPERPRIOR` and a
+    vague GLS mean), ``volume_mean`` the log apparent density ``log(y / V(beta))``.
+    ``hyperprior`` (calibrated only) defaults to the one of the target.
     """
     f = _float()
+    log_target = log_mass or volume_mean
+    if hyperprior is None:
+        hyperprior = LOG_HYPERPRIOR if log_target else DEFAULT_HYPERPRIOR
     hyper = np.asarray([hyperprior.log_amp, hyperprior.log_length, hyperprior.log_noise], float)
     if not calibrated:
         hyper[:, 1] = 0.0
+    # the constant mean: A9's, known (kg); estimated (GLS, vague prior) for log targets
+    mean_prior = [0.0, np.inf] if log_target else [PRIOR_MEAN, 0.0]
     return Model(
         X=jnp.zeros((capacity, D), f), y=jnp.zeros((capacity,), f),
         mask=jnp.zeros((capacity,), bool),
@@ -159,9 +180,10 @@ def empty(capacity: int = CAPACITY, *, calibrated: bool = True, additive: bool =
         log_amp=jnp.asarray(hyper[0, 0] if calibrated else 0.0, f),
         log_length=jnp.full((D,), hyper[1, 0] if calibrated else 0.0, f),
         log_noise=jnp.asarray(hyper[2, 0] if calibrated else np.log(0.1), f),
-        additive=jnp.asarray(additive), log_mass=jnp.asarray(log_mass or calibrated),
+        additive=jnp.asarray(additive), log_mass=jnp.asarray(log_mass),
         log_density=jnp.asarray(volume_mean), natural=jnp.asarray(calibrated),
-        gls_mean=jnp.asarray(calibrated), hyper=jnp.asarray(hyper, f))
+        gls_mean=jnp.asarray(calibrated), hyper=jnp.asarray(hyper, f),
+        mean_prior=jnp.asarray(mean_prior, f))
 
 
 def add(model: Model, x, y) -> Model:
@@ -302,6 +324,8 @@ def refit(model: Model, *, key=None, bounds: Bounds = DEFAULT_BOUNDS, n_steps: i
     y_std = jnp.sqrt(jnp.sum((raw - y_mean) ** 2 * maskf) / nz)
     y_std = jnp.where(y_std > 1e-12, y_std, jnp.where(model.log_mass, 0.5, PRIOR_STD))
     y_std = jnp.where(model.natural, 1.0, y_std)
+    # a known mean function centres the targets, so the LML is that of the GP with this mean
+    y_mean = jnp.where(model.gls_mean & (model.mean_prior[1] == 0), model.mean_prior[0], y_mean)
     model = model._replace(x_mean=x_mean, x_std=x_std, y_mean=y_mean, y_std=y_std)
     Xs, maskf, t = _standardised(model)
 
@@ -353,10 +377,12 @@ def refit(model: Model, *, key=None, bounds: Bounds = DEFAULT_BOUNDS, n_steps: i
     thetas, losses = jax.vmap(solve)(jnp.clip(inits, lo, hi))
     best = unpack(thetas[jnp.argmin(losses)])
     fitted = model._replace(log_amp=best[0], log_length=best[1], log_noise=best[2])
-    # fewer than 2 objects: the hyper-parameters are not identifiable (one zero target drives c
-    # and sigma_n^2 to their lower bounds), so keep the current ones (defaults: the hyperprior's
-    # modes; plain model c = 1, l = 1, sigma_n^2 = 0.1, the flat prior's scale, A9)
-    return jax.tree.map(lambda a, b: jnp.where(n >= 2, a, b), fitted, model)
+    # fewer than 2 objects (calibrated: MIN_FIT): the hyper-parameters are not identifiable (one
+    # zero target drives c and sigma_n^2 to their lower bounds; 2-3 make the calibrated GP
+    # overconfident), so keep the current ones (defaults: the hyperprior's modes; plain model
+    # c = 1, l = 1, sigma_n^2 = 0.1, the flat prior's scale, A9)
+    fit_from = jnp.where(model.natural, MIN_FIT, 2)
+    return jax.tree.map(lambda a, b: jnp.where(n >= fit_from, a, b), fitted, model)
 
 
 def with_params(model: Model, *, amp, length, noise) -> Model:
@@ -386,20 +412,26 @@ def predict(model: Model, Xq, *, include_noise: bool = True, sigma_min: float = 
     gp = _gp(model, model.log_amp, model.log_length, model.log_noise, Xs, maskf)
     Xqs = (_features(model, Xq) - model.x_mean) / model.x_std
     ones = jnp.ones(Xq.shape[0], Xq.dtype)
-    # GLS constant mean (R&W eq. 2.42, vague prior): b = h^T K^-1 t / h^T K^-1 h with h the mask;
-    # the prediction uses t - b h, and (1 - h^T K^-1 k*)^2 / (h^T K^-1 h) joins the variance
+    # GLS constant mean (R&W eq. 2.42, prior b ~ N(b0, B)): with h the mask and A = h^T K^-1 h
+    # + 1/B, b = (h^T K^-1 t + b0 / B) / A; the prediction uses t - b h, and
+    # (1 - h^T K^-1 k*)^2 / A joins the variance (B = inf: the vague prior, 1/B = 0; B = 0: a
+    # known mean, b = b0 and no added variance)
     Ky = gp.kernel((Xs, maskf), (Xs, maskf)) + jnp.diag(
         jnp.where(maskf > 0, jnp.exp(model.log_noise), 1.0))
     Lk = jnp.linalg.cholesky(Ky)
     solve = lambda v: jax.scipy.linalg.cho_solve((Lk, True), v)
     Kinv_h = solve(maskf)
-    hKh = jnp.maximum(maskf @ Kinv_h, 1e-12)
-    b = jnp.where(model.gls_mean, (Kinv_h @ t) / hKh, 0.0)
+    known = model.mean_prior[1] == 0
+    b_inv = jnp.where(known, 0.0, model.y_std**2 / model.mean_prior[1])  # 1/B, normalised
+    b0 = (model.mean_prior[0] - model.y_mean) / model.y_std
+    hKh = jnp.maximum(maskf @ Kinv_h + b_inv, 1e-12)
+    b = jnp.where(known, b0, (Kinv_h @ t + b_inv * b0) / hKh)
+    b = jnp.where(model.gls_mean, b, 0.0)
     # explicit zero test diagonal: tinygp's default adds sqrt(machine eps) (3e-4 in float32)
     cond = gp.condition(t - b * maskf, (Xqs, ones), diag=0.0).gp
     mu_n, var_n = cond.loc + b, cond.variance
     Ks = gp.kernel((Xs, maskf), (Xqs, ones))  # [cap, m]
-    var_n = var_n + jnp.where(model.gls_mean, (1.0 - Kinv_h @ Ks) ** 2 / hKh, 0.0)
+    var_n = var_n + jnp.where(model.gls_mean & ~known, (1.0 - Kinv_h @ Ks) ** 2 / hKh, 0.0)
     if include_noise:
         var_n = var_n + jnp.exp(model.log_noise)
     var_n = jnp.maximum(var_n, 0.0)
