@@ -140,7 +140,8 @@ class Model(NamedTuple):
     gls_mean: jax.Array  # [] bool: GLS constant mean with its variance added (R&W eq. 2.42)
     hyper: jax.Array  # [3, 2] (mean, std) of the log-normal hyperpriors; std 0 = none (MLE)
     mean_prior: jax.Array  # [2] (mean, variance) of the constant mean, raw target units:
-    #                        variance 0 = known (the mean function), inf = vague GLS (eq. 2.42)
+    #                        variance 0 = known (the mean function), inf = vague GLS (eq. 2.42);
+    #                        no other variance is used
 
     @property
     def n(self) -> jax.Array:
@@ -412,20 +413,18 @@ def predict(model: Model, Xq, *, include_noise: bool = True, sigma_min: float = 
     gp = _gp(model, model.log_amp, model.log_length, model.log_noise, Xs, maskf)
     Xqs = (_features(model, Xq) - model.x_mean) / model.x_std
     ones = jnp.ones(Xq.shape[0], Xq.dtype)
-    # GLS constant mean (R&W eq. 2.42, prior b ~ N(b0, B)): with h the mask and A = h^T K^-1 h
-    # + 1/B, b = (h^T K^-1 t + b0 / B) / A; the prediction uses t - b h, and
-    # (1 - h^T K^-1 k*)^2 / A joins the variance (B = inf: the vague prior, 1/B = 0; B = 0: a
-    # known mean, b = b0 and no added variance)
+    # constant mean: known (mean_prior variance 0: b = b0, nothing added), or GLS with a vague
+    # prior (R&W eq. 2.42): b = h^T K^-1 t / h^T K^-1 h with h the mask; the prediction uses
+    # t - b h, and (1 - h^T K^-1 k*)^2 / (h^T K^-1 h) joins the variance
     Ky = gp.kernel((Xs, maskf), (Xs, maskf)) + jnp.diag(
         jnp.where(maskf > 0, jnp.exp(model.log_noise), 1.0))
     Lk = jnp.linalg.cholesky(Ky)
     solve = lambda v: jax.scipy.linalg.cho_solve((Lk, True), v)
     Kinv_h = solve(maskf)
     known = model.mean_prior[1] == 0
-    b_inv = jnp.where(known, 0.0, model.y_std**2 / model.mean_prior[1])  # 1/B, normalised
     b0 = (model.mean_prior[0] - model.y_mean) / model.y_std
-    hKh = jnp.maximum(maskf @ Kinv_h + b_inv, 1e-12)
-    b = jnp.where(known, b0, (Kinv_h @ t + b_inv * b0) / hKh)
+    hKh = jnp.maximum(maskf @ Kinv_h, 1e-12)
+    b = jnp.where(known, b0, (Kinv_h @ t) / hKh)
     b = jnp.where(model.gls_mean, b, 0.0)
     # explicit zero test diagonal: tinygp's default adds sqrt(machine eps) (3e-4 in float32)
     cond = gp.condition(t - b * maskf, (Xqs, ones), diag=0.0).gp
