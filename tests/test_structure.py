@@ -156,3 +156,22 @@ def test_public_functions_have_docstrings():
                     not node.name.startswith("_") and ast.get_docstring(node) is None:
                 bare.append(f"{path.relative_to(PKG)}: {node.name}")
     assert not bare, "public names without a docstring:\n" + "\n".join(bare)
+
+
+def test_readme_table_matches_the_tree():
+    """Every row of the README's "What is where" table that names a ``vtcm_jax/`` folder names
+    each of its modules, and every module it names exists there."""
+    readme = (PKG.parent / "README.md").read_text()
+    table = readme.split("## What is where", 1)[1].split("\n## ", 1)[0]
+    rows = [r for r in table.splitlines() if "`vtcm_jax/" in r]
+    folders = set()
+    for row in rows:
+        folder = re.search(r"`vtcm_jax/(\w+)/`", row).group(1)
+        folders.add(folder)
+        named = set(re.findall(r"`(?:\w+/)?(\w+)\.py`", row))
+        have = {f[:-3] for f in (f.name for f in (PKG / folder).iterdir())
+                if f.endswith(".py") and f not in ("__init__.py", "__main__.py")}
+        assert named - have == set(), f"{folder}: the README names missing modules"
+        assert have - named == set(), f"{folder}: modules the README does not name"
+    packages = {d.name for d in PKG.iterdir() if (d / "__init__.py").is_file()}
+    assert packages == folders
