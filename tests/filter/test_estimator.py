@@ -147,3 +147,42 @@ def test_models_from_logs_packs_each_log_and_does_not_recompile():
     n0 = E._pack_models._cache_size()
     pack(7)
     assert E._pack_models._cache_size() == n0
+
+
+def test_observations_from_logs_mask_each_log_and_do_not_recompile():
+    """The batched observations against the per-log reference (``observation.occlusion_masks``
+    called eagerly on each log, then ``make_observations``): equal masks and values; a second
+    batch of new pad paths and finger lengths reuses the compiled mask program."""
+    import logfactory
+
+    from vtcm_jax.filter import observation
+
+    def logs(seed):
+        out = []
+        for i in range(3):
+            it = logfactory.make_log(seed + i, steps=5)
+            # a pad path that crosses the image and a finger, so the masks are not empty
+            pusher = np.asarray(it.pusher, np.float32).copy()
+            pusher[:, :2] = np.linspace([-0.05 + 0.01 * i, 0.0], [0.03, 0.01 * i], len(pusher))
+            out.append(it._replace(pusher=pusher, finger_length=0.05 * (i + seed % 2)))
+        return out
+
+    inters = logs(0)
+    got = E.observations_from_logs(inters)
+    covered = 0
+    for i, it in enumerate(inters):
+        occ = np.asarray(observation.occlusion_masks(
+            it.cameras["observation"].to_camera(), np.asarray(it.pusher, np.float32)[1:],
+            float(it.pusher_radius), float(it.finger_length)))
+        covered += occ.sum()
+        want = F.make_observations(it.images, it.forces, approach=it.approach_forces,
+                                   occluded=occ)
+        jax.tree.map(lambda a, b, i=i: np.testing.assert_array_equal(np.asarray(a)[i],
+                                                                     np.asarray(b)), got, want)
+        single = E.observations_from_log(it)
+        jax.tree.map(lambda a, b, i=i: np.testing.assert_array_equal(np.asarray(a)[i],
+                                                                     np.asarray(b)), got, single)
+    assert covered > 20  # the pad is in view: the comparison is not of empty masks
+    n0 = E._occlusion_masks._cache_size()
+    E.observations_from_logs(logs(7))
+    assert E._occlusion_masks._cache_size() == n0

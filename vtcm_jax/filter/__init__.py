@@ -39,6 +39,7 @@ from vtcm_jax.filter.estimator import estimate as estimate
 from vtcm_jax.filter.estimator import estimate_batch as estimate_batch
 from vtcm_jax.filter.estimator import models_from_logs as models_from_logs
 from vtcm_jax.filter.estimator import observations_from_log as observations_from_log
+from vtcm_jax.filter.estimator import observations_from_logs as observations_from_logs
 from vtcm_jax.filter.estimator import observe as observe
 from vtcm_jax.filter.estimator import observe_soft as observe_soft
 from vtcm_jax.filter.estimator import process as process

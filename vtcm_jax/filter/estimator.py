@@ -82,14 +82,28 @@ def observations_from_log(it, *, occlusion: bool = True) -> F.Observations:
     Interaction`): its images and forces, tared by its approach window, with the pixels the
     pad and finger cover masked out (``occlusion``; False: every pixel counts, the ablation).
     """
-    occluded = None
+    return jax.tree.map(lambda a: a[0], observations_from_logs([it], occlusion=occlusion))
+
+
+def observations_from_logs(inters, *, occlusion: bool = True) -> F.Observations:
+    """:func:`observations_from_log` of logged pushes of one step count and image size, stacked
+    on axis 0; the occlusion masks of all of them come from one compiled call."""
+    occluded = [None] * len(inters)
     if occlusion:
-        cam = it.cameras["observation"].to_camera()
-        occluded = np.asarray(observation.occlusion_masks(
-            cam, np.asarray(it.pusher, np.float32)[1:], float(it.pusher_radius),
-            float(it.finger_length)))
-    return F.make_observations(it.images, it.forces, approach=it.approach_forces,
-                               occluded=occluded)
+        f32 = lambda xs: np.asarray(xs, np.float32)
+        cams = [it.cameras["observation"].to_camera() for it in inters]
+        occluded = np.asarray(_occlusion_masks(
+            jax.tree.map(lambda *a: np.stack(a), *cams),
+            np.stack([f32(it.pusher)[1:] for it in inters]),
+            f32([it.pusher_radius for it in inters]), f32([it.finger_length for it in inters])))
+    obs = [F.make_observations(it.images, it.forces, approach=it.approach_forces, occluded=o)
+           for it, o in zip(inters, occluded, strict=True)]
+    return jax.tree.map(lambda *a: np.stack(a), *obs)
+
+
+@compile_cache.jit
+def _occlusion_masks(cams, pushers, radii, finger_lengths):
+    return jax.vmap(observation.occlusion_masks)(cams, pushers, radii, finger_lengths)
 
 
 @compile_cache.jit

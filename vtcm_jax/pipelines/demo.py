@@ -196,9 +196,7 @@ def prepare(specs, *, seed: int = 0, n_points: int = 2048, sigma_force: float = 
         records[p.obj] = inter
     pc, pm = zip(*(fixed_size_cloud(c, n_points, rng) for c in clouds), strict=True)
     models = models_from_logs(records, betas, fit_pose, np.stack(pc), np.stack(pm))
-    stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)
-    obss = stack([F.observations_from_log(it)
-                  for it in records])
+    obss = jax.tree.map(jnp.asarray, F.observations_from_logs(records))
     data = LoopData(jnp.asarray(betas), jnp.asarray([s.mass for s in specs], jnp.float32),
                     models, obss, jnp.asarray(fit_pose))
     return Prepared(data, [s.name for s in specs], fits,

@@ -213,8 +213,7 @@ def build_inputs(
     models = models_from_logs(inters, betas, pose0, np.stack(clouds), np.stack(cmasks),
                               pusher_radius=pusher_radius)
     stack = lambda xs: jax.tree.map(lambda *a: np.stack(a), *xs)
-    obss = stack([F.observations_from_log(it)
-                  for it in inters])
+    obss = F.observations_from_logs(inters)
     priors = stack([F.make_prior(p0, m, v) for p0, m, v in zip(pose0, mean, var, strict=True)])
     return jax.tree.map(jnp.asarray, priors), jax.tree.map(jnp.asarray, obss), models, betas
 
