@@ -11,6 +11,9 @@ the same objects and initial yaws:
   (:data:`vtcm_jax.sim.sensors.FT300_STEP_NOISE_STD`, so the two differ in bias, drift,
   low-pass and quantisation, not in noise level).
 
+Two more arms take the halves apart: realistic views with the oracle's force readings, and
+oracle views with the FT 300-S model.
+
 The push is chosen on each arm's own fit, so the two arms' pushes differ where the fits do. Each
 arm's objects are filtered from the flat prior N(0.5, 0.25^2) (A9), so the figure measures what
 perception costs, not what the CM prior adds. Shape error: tests/shapegen.py's two-sided surface
@@ -44,6 +47,10 @@ ARMS = {
     "realistic": dict(perception="realistic", force_sensor="ft300"),
     "oracle": dict(perception="oracle", force_sensor="ideal",
                    sigma_force=sensors.FT300_STEP_NOISE_STD),
+    # the two halves apart: which of views and force sensor costs what
+    "realistic_views_ideal_force": dict(perception="realistic", force_sensor="ideal",
+                                        sigma_force=sensors.FT300_STEP_NOISE_STD),
+    "oracle_views_ft300": dict(perception="oracle", force_sensor="ft300"),
 }
 
 
@@ -119,7 +126,7 @@ def main(argv=None):
             bench.record(seed=seed, arm=arm, prep_s=t_prep, names=prep.names, shape_rel_err=s,
                          mass_rel_err=m)
     table = {arm: {k: summary(v) for k, v in e.items()} for arm, e in errs.items()}
-    print("| perception | shape median | shape worst | mass median | mass p90 |")
+    print("| arm | shape median | shape worst | mass median | mass p90 |")
     print("|---|---|---|---|---|")
     for arm, t in table.items():
         print(f"| {arm} | {100 * t['shape']['median']:.2f} % | {100 * t['shape']['max']:.2f} % | "
