@@ -87,6 +87,7 @@ FEATURE_SCALE = 0.5  # natural units of (eps1, eps2, ln ax, ln ay, ln az) (calib
 # shortest length scale of the calibrated model, in those units: 0.1 in eps and 10 % in the
 # semi-axes, about what EMS resolves from partial, noisy views of one object
 LENGTH_MIN = 0.2
+GRAD_TOL = 1e-2  # max |d loss / d log-parameter| (nats) at which L-BFGS stops early
 LS_STEPS = 8  # zoom line-search budget per L-BFGS iteration (vmapped: the slowest start sets it)
 _LOG_2PI = float(np.log(2.0 * np.pi))
 
@@ -356,14 +357,18 @@ def refit(model: Model, *, key=None, bounds: Bounds = DEFAULT_BOUNDS, n_steps: i
     vg = optax.value_and_grad_from_state(loss)
 
     def solve(theta0):
-        def step(carry, _):
-            theta, state = carry
+        def step(carry):
+            theta, state, k, _ = carry
             value, grad = vg(theta, state=state)
             grad = jnp.where(jnp.isfinite(grad), grad, 0.0)
             upd, state = opt.update(grad, state, theta, value=value, grad=grad, value_fn=loss)
-            return (optax.apply_updates(theta, upd), state), None
+            return optax.apply_updates(theta, upd), state, k + 1, jnp.max(jnp.abs(grad))
 
-        (theta, _), _ = jax.lax.scan(step, (theta0, opt.init(theta0)), None, length=n_steps)
+        # stop at a stationary point: near one, float32 noise makes the zoom line search spend
+        # its whole budget on steps that change nothing (under vmap, once every start is there)
+        go = lambda c: (c[2] < n_steps) & (c[3] > GRAD_TOL)
+        theta, *_ = jax.lax.while_loop(go, step, (theta0, opt.init(theta0), 0,
+                                                  jnp.asarray(jnp.inf, theta0.dtype)))
         theta = jnp.clip(theta, lo, hi)
         v = loss(theta)
         return theta, jnp.where(jnp.isfinite(v), v, jnp.inf)
