@@ -175,3 +175,17 @@ def test_readme_table_matches_the_tree():
         assert have - named == set(), f"{folder}: modules the README does not name"
     packages = {d.name for d in PKG.iterdir() if (d / "__init__.py").is_file()}
     assert packages == folders
+
+
+def test_paths_in_the_docs_exist():
+    """Every ``vtcm_jax/...`` or ``tests/...`` file that a README or ARCHITECTURE.md names
+    exists (paths go stale when modules move)."""
+    root = PKG.parent
+    docs = ["README.md", "ARCHITECTURE.md", "benchmarks/README.md", "notebooks/README.md"]
+    stale = []
+    for doc in docs:
+        text = (root / doc).read_text()
+        for m in re.finditer(r"(?:vtcm_jax|tests)/[\w/]*\w\.py", text):
+            if not (root / m.group(0)).exists():
+                stale.append(f"{doc}: {m.group(0)}")
+    assert not stale, "stale paths:\n" + "\n".join(stale)
