@@ -20,9 +20,9 @@ from vtcm_jax.cmgp.gp import CAPACITY as CAPACITY
 from vtcm_jax.cmgp.gp import DEFAULT_BOUNDS as DEFAULT_BOUNDS
 from vtcm_jax.cmgp.gp import DEFAULT_HYPERPRIOR as DEFAULT_HYPERPRIOR
 from vtcm_jax.cmgp.gp import FEATURE_SCALE as FEATURE_SCALE
+from vtcm_jax.cmgp.gp import GRAD_TOL as GRAD_TOL
 from vtcm_jax.cmgp.gp import LENGTH_MIN as LENGTH_MIN
 from vtcm_jax.cmgp.gp import LOG_HYPERPRIOR as LOG_HYPERPRIOR
-from vtcm_jax.cmgp.gp import GRAD_TOL as GRAD_TOL
 from vtcm_jax.cmgp.gp import LS_STEPS as LS_STEPS
 from vtcm_jax.cmgp.gp import M_MIN as M_MIN
 from vtcm_jax.cmgp.gp import MIN_FIT as MIN_FIT
