@@ -192,3 +192,23 @@ def test_perception_and_approach_round_trip_and_default(tmp_path):
         L.validate_interaction(a._replace(perception="magic"))
     with pytest.raises(InputError, match="approach_forces has shape"):
         L.validate_interaction(a._replace(approach_forces=np.zeros((3, 3), np.float32)))
+
+
+def test_robot_joints_round_trip_default_and_checks(tmp_path):
+    a = _inter(T=5)._replace(robot="ur5e-panda", simulator="mujoco")
+    joints = np.random.default_rng(1).normal(0, 1, (6, L.ROBOT_JOINTS)).astype(np.float32)
+    b = L.read_interaction(L.write_interaction(str(tmp_path / "a.h5"), a._replace(
+        robot_joints=joints)))
+    np.testing.assert_array_equal(b.robot_joints, joints)
+    with h5py.File(tmp_path / "a.h5", "a") as f:  # as a version 3 file: no joint path
+        f.attrs["schema_version"] = 3
+        del f["steps/robot_joints"]
+    assert L.read_interaction(str(tmp_path / "a.h5")).robot_joints.size == 0
+    with pytest.raises(InputError, match=r"robot_joints has 5 rows, expected T\+1 = 6"):
+        L.validate_interaction(a._replace(robot_joints=joints[:5]))
+    with pytest.raises(InputError, match="expected 13 for ur5e-panda"):
+        L.validate_interaction(a._replace(robot_joints=joints[:, :7]))
+    with pytest.raises(InputError, match="robot is none"):
+        L.validate_interaction(a._replace(robot="none", robot_joints=joints))
+    with pytest.raises(InputError, match="robot_joints contains NaN"):
+        L.validate_interaction(a._replace(robot_joints=np.full_like(joints, np.nan)))

@@ -114,7 +114,7 @@ def test_short_push_slides_the_box_with_mu_m_g(heavy):
 
 
 @needs_models
-def test_cli_writes_valid_logs(tmp_path):
+def test_cli_writes_valid_logs(tmp_path, monkeypatch):
     spec = tmp_path / "spec.json"
     spec.write_text(json.dumps(HEAVY))
     out = tmp_path / "logs"
@@ -125,7 +125,83 @@ def test_cli_writes_valid_logs(tmp_path):
     assert (inter.images > 0).mean() > 0.05  # the object is in view
     assert inter.view_depth.shape[0] == 3 and len(inter.cloud) > 500
     assert inter.mass == pytest.approx(2.0)
+    assert inter.robot == "ur5e-panda" and inter.simulator == "mujoco"
+    assert inter.robot_joints.shape == (11, 13)  # the joint path that masks the arm
+    # re-estimation masks the arm from the joint path (pipelines.reestimate.build_inputs)
+    res = tmp_path / "est.json"
+    calls, real = [], robots.arm_masks
+    monkeypatch.setattr(robots, "arm_masks", lambda *a, **k: calls.append(1) or real(*a, **k))
+    assert main(["estimate", str(out), "--out", str(res), "--chunk", "1",
+                 "--sigma-points", "16"]) == 0
+    (r,) = json.loads(res.read_text())["results"].values()
+    assert np.isfinite(r["mass_mean"]) and abs(r["mass_mean"] - 2.0) < 0.5
+    assert calls == [1]
     # the FT 300-S readings are untared: the approach window's mean is the offset
     assert inter.approach_forces.shape == (3, 2)
     f = np.linalg.norm(inter.forces[3:] - inter.approach_forces.mean(0), axis=1)
     assert f.mean() == pytest.approx(0.3 * 2.0 * 9.81, rel=0.05)
+
+
+@needs_models
+def test_arm_hides_part_of_the_object_and_its_mask_covers_it():
+    """The push images see the arm; the pixels it hides are masked from the logged joint path.
+
+    A 6 cm box pushed 3 s by the UR5e, seen by the Panda's camera: the images cast with and
+    without the robots in the rays (the push's own scene) give the pixels the arm hides.
+    :func:`robots.arm_masks` (the robot model alone, in a scene without this object, at the
+    logged joints) must cover them, and the filter on the occluded images with the mask must
+    end within 2 mm of its run on the unoccluded images (same Monte-Carlo draws)."""
+    import jax
+    import jax.numpy as jnp
+    import logfactory
+
+    from vtcm_jax import filter as F
+    from vtcm_jax.io import logs as L
+    from vtcm_jax.sim import rollout
+    from vtcm_jax.sim.objects import box
+
+    half, steps, dt = (0.03, 0.03, 0.03), 30, 0.1
+    spec = box("b", half, 0.3)
+    rs = robots.RobotScene(spec)
+    pose0 = np.zeros(3)
+    c, d = dataset.boundary_push(spec, pose0, np.pi / 2)
+    r = robots.push(rs, pose0, c, d, duration=steps * dt)
+    cam = r.camera
+    clear_z = robots.depth_images(rs, r.qpos[1:], cam)
+    hidden_z = robots.depth_images(rs, r.qpos[1:], cam, arm=True)
+    hidden = (clear_z > 0) & (hidden_z == 0)
+    assert hidden.sum() > 0.2 * (clear_z > 0).sum()  # the arm hides a fifth of the object
+    joints = robots.joint_path(rs, r.qpos)
+    assert joints.shape == (steps + 1, L.ROBOT_JOINTS)
+    mask = robots.arm_masks(joints[1:], cam)
+    assert (hidden & mask).sum() >= 0.98 * hidden.sum()
+    assert mask.mean() < 0.5  # a mask, not the whole image
+
+    img = lambda z: np.asarray(rollout.depth_observation(cam, jnp.asarray(z)), np.float32)
+    rng = np.random.default_rng(3)
+    cams = logfactory.cameras()
+    cams["observation"] = L.CameraRecord.from_camera(cam)
+    base = dict(name="b", mass=spec.mass, friction=spec.friction, mu_r=rs.mu_r,
+                beta=np.asarray(spec.beta, np.float32), poses=r.poses.astype(np.float32),
+                cameras=cams, view_depth=np.zeros((3, 120, 160), np.float32),
+                cloud=logfactory.box_cloud(rng, 512, half), contact=np.asarray(c, np.float32),
+                direction=np.asarray(d, np.float32), speed=0.025, duration=steps * dt, dt=dt,
+                forces=(r.forces + rng.normal(0, 0.03, r.forces.shape)).astype(np.float32),
+                time=(np.arange(1, steps + 1) * dt).astype(np.float32),
+                pusher=r.pusher.astype(np.float32), simulator="mujoco", robot="ur5e-panda",
+                robot_joints=joints)
+    clear = L.validate_interaction(L.Interaction(images=img(clear_z), **base))
+    occluded = L.validate_interaction(L.Interaction(images=img(hidden_z), **base))
+    inters = [clear, occluded]
+    obs = F.observations_from_logs(inters, more_occluded=[None, mask])
+    cloud = np.stack([clear.cloud] * 2)
+    model = F.models_from_logs(inters, np.stack([clear.beta] * 2), np.zeros((2, 3), np.float32),
+                               cloud, np.ones(cloud.shape[:2], bool))
+    stack = lambda xs: jax.tree.map(lambda *a: jnp.stack([jnp.asarray(x) for x in a]), *xs)
+    prior = stack([F.make_prior(np.zeros(3), 0.5, 0.25**2)] * 2)
+    res = F.estimate_batch(prior, jax.tree.map(jnp.asarray, obs), model, F.default_params(),
+                           keys=jnp.stack([jax.random.PRNGKey(0)] * 2),
+                           options=F.FilterOptions(n_sigma=32))
+    m = np.asarray(res.means)
+    assert np.linalg.norm(m[1, -1, :2] - m[0, -1, :2]) < 2e-3
+    assert np.linalg.norm(m[0, -1, :2] - r.poses[-1, :2]) < 3e-3  # and both track the box

@@ -85,9 +85,12 @@ def observations_from_log(it, *, occlusion: bool = True) -> F.Observations:
     return jax.tree.map(lambda a: a[0], observations_from_logs([it], occlusion=occlusion))
 
 
-def observations_from_logs(inters, *, occlusion: bool = True) -> F.Observations:
+def observations_from_logs(inters, *, occlusion: bool = True,
+                           more_occluded=None) -> F.Observations:
     """:func:`observations_from_log` of logged pushes of one step count and image size, stacked
-    on axis 0; the occlusion masks of all of them come from one compiled call."""
+    on axis 0; the occlusion masks of all of them come from one compiled call.
+    ``more_occluded``: per log, ``None`` or further occluded pixels ``[T, H, W]`` (bool), e.g.
+    the robot arm's (:func:`vtcm_jax.sim.robots.arm_masks`), joined to the pad's."""
     occluded = [None] * len(inters)
     if occlusion:
         f32 = lambda xs: np.asarray(xs, np.float32)
@@ -96,6 +99,9 @@ def observations_from_logs(inters, *, occlusion: bool = True) -> F.Observations:
             jax.tree.map(lambda *a: np.stack(a), *cams),
             np.stack([f32(it.pusher)[1:] for it in inters]),
             f32([it.pusher_radius for it in inters]), f32([it.finger_length for it in inters])))
+    if more_occluded is not None:
+        occluded = [m if o is None else (o if m is None else o | np.asarray(m, bool))
+                    for o, m in zip(occluded, more_occluded, strict=True)]
     obs = [F.make_observations(it.images, it.forces, approach=it.approach_forces, occluded=o)
            for it, o in zip(inters, occluded, strict=True)]
     return jax.tree.map(lambda *a: np.stack(a), *obs)

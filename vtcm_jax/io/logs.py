@@ -1,4 +1,4 @@
-"""Logged interactions: one HDF5 file per push (h5py), schema version 3 (versions 1, 2 still read).
+"""Logged interactions: one HDF5 file per push (h5py), schema version 4 (versions 1-3 still read).
 
 The schema is one table, :data:`FIELDS` (and :data:`CAMERA_FIELDS`, repeated for each camera of
 :data:`CAMERA_NAMES`): every field's HDF5 location, shape, dtype, unit, whether NaN is allowed,
@@ -23,7 +23,9 @@ pixels; :mod:`vtcm_jax.shape.segmentation` cuts the object out) or the object's 
 in the zero-load approach before contact (:data:`vtcm_jax.sim.sensors.APPROACH_S`), whose mean is
 the sensor offset the filter subtracts from ``forces`` (the tare,
 :func:`vtcm_jax.filter.make_observations`); older files read as ``oracle`` with no window
-(``forces`` used as they are).
+(``forces`` used as they are). Version 4 adds ``robot_joints``, the robots' joint path, from
+which the pixels the arm covers in the push images are masked
+(:func:`vtcm_jax.sim.robots.arm_masks`); older files read with none.
 
 :func:`write_interaction` writes atomically (:func:`vtcm_jax.io.files.atomic_write`), so an
 interrupted write leaves no file. :func:`read_interaction` checks every field and raises
@@ -44,13 +46,14 @@ from vtcm_jax.errors import InputError
 from vtcm_jax.geometry.camera import make_camera
 from vtcm_jax.io.files import atomic_write
 
-SCHEMA_VERSION = 3
-READABLE_VERSIONS = (1, 2, 3)
+SCHEMA_VERSION = 4
+READABLE_VERSIONS = (1, 2, 3, 4)
 PERCEPTION = ("oracle", "realistic")  # what view_depth holds (version 3)
 CAMERA_NAMES = ("view0", "view1", "view2", "observation")
 DEFAULT_PUSHER_RADIUS = 0.005  # m, the simulated finger pad (vtcm_jax.sim.scene.PUSHER_RADIUS)
 SIMULATORS = ("mjx", "mujoco")
 ROBOTS = ("none", "ur5e-panda")
+ROBOT_JOINTS = 13  # ur5e-panda: the UR5e's 6 joints, then the Panda's 7
 UNIT_TOLERANCE = 1e-3  # | |direction| - 1 | allowed
 MAX_FORCE = 1e4  # N; a reading beyond it is a unit error or a diverged sensor
 
@@ -137,6 +140,10 @@ FIELDS = (
       f"maxabs:{MAX_FORCE:g}", nan=True, required=False, default=np.zeros((0, 2), np.float32)),
     F("time", "/steps/time", ("T",), "f4", "s", "time stamps t_{k+1} = (k + 1) dt"),
     F("pusher", "/steps/pusher", ("T+1", 3), "f4", "m", "pusher position (world)"),
+    F("robot_joints", "/steps/robot_joints", ("R", "J"), "f4", "rad",
+      "joint positions of the robots at t_0..t_T (R = T+1; ur5e-panda: J = 13, the UR5e's 6 "
+      "then the Panda's 7); with the robot model they mask the pixels the arm covers; 0 x 0: "
+      "no robot (version 4)", required=False, default=np.zeros((0, 0), np.float32)),
 )
 CAMERA_FIELDS = (  # relative to /cameras/<name>; vtcm_jax.geometry.camera conventions (OpenCV)
     F("height", ".height", None, "i8", "px", "image height", ">0"),
@@ -231,6 +238,7 @@ class Interaction(NamedTuple):
     perception: str = "oracle"  # "oracle" | "realistic": what view_depth holds
     approach_forces: np.ndarray = np.zeros((0, 2), np.float32)  # [A, 2] zero-load readings, N
     finger_length: float = 0.0  # m, the finger seen above the pad (0: the pad alone)
+    robot_joints: np.ndarray = np.zeros((0, 0), np.float32)  # [T+1, J] rad; 0 x 0: no robot
 
     @property
     def steps(self) -> int:
@@ -389,6 +397,15 @@ def _cross_checks(inter: Interaction, file: str) -> None:
         if not c.z_far > c.z_near:
             raise InputError(f"{file}: /cameras/{n}/z_far ({c.z_far:g} m) must exceed z_near "
                              f"({c.z_near:g} m)")
+    rj = np.asarray(inter.robot_joints)
+    if rj.size and rj.shape[0] != inter.steps + 1:
+        raise InputError(f"{file}: /steps/robot_joints has {rj.shape[0]} rows, expected T+1 = "
+                         f"{inter.steps + 1} (one per pusher sample)")
+    if inter.robot == "ur5e-panda" and rj.size and rj.shape[1] != ROBOT_JOINTS:
+        raise InputError(f"{file}: /steps/robot_joints has {rj.shape[1]} columns, expected "
+                         f"{ROBOT_JOINTS} for ur5e-panda (the UR5e's 6, then the Panda's 7)")
+    if inter.robot == "none" and rj.size:
+        raise InputError(f"{file}: /steps/robot_joints is not empty, but /.robot is none")
     if np.isnan(np.asarray(inter.forces)).any(axis=1).all():
         raise InputError(f"{file}: /steps/forces: every reading is NaN (mass is unobservable)")
 

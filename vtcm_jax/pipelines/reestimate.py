@@ -4,7 +4,7 @@ Each log (:mod:`vtcm_jax.io.logs`) is turned into the filter's inputs: its initi
 fitted with EMS (one batched call per chunk), the fitted superquadric and pose give the push
 model and the renderer's reference pose, the measured pusher path gives the contact path, and
 the logged images and forces the observations (tared by the log's zero-load approach readings
-when it has them). A log whose ``view_depth`` holds the raw whole-scene views (``perception =
+when it has them; the pixels that the pad and, in a robot log, the arm cover are masked). A log whose ``view_depth`` holds the raw whole-scene views (``perception =
 realistic``) is segmented here (:func:`vtcm_jax.shape.segmentation.object_cloud`, keyed by the
 log's id) and that cloud, outliers and all, is fitted; an oracle log's logged cloud is used as it
 is. The dual filter then runs on the whole chunk as
@@ -45,6 +45,7 @@ from vtcm_jax.io.logs import read_interaction
 from vtcm_jax.io.priors import Prior
 from vtcm_jax.shape import fit_superquadrics
 from vtcm_jax.shape.segmentation import object_cloud
+from vtcm_jax.sim import robots
 from vtcm_jax.util import sharding
 from vtcm_jax.util.padding import fixed_size_cloud, pad_leading
 from vtcm_jax.version import __version__
@@ -213,7 +214,10 @@ def build_inputs(
     models = models_from_logs(inters, betas, pose0, np.stack(clouds), np.stack(cmasks),
                               pusher_radius=pusher_radius)
     stack = lambda xs: jax.tree.map(lambda *a: np.stack(a), *xs)
-    obss = F.observations_from_logs(inters)
+    # a robot log's arm hides part of the object: its pixels, from the joint path, are masked
+    arm = [robots.arm_masks(it.robot_joints[1:], it.cameras["observation"].to_camera())
+           if np.asarray(it.robot_joints).size else None for it in inters]
+    obss = F.observations_from_logs(inters, more_occluded=arm)
     priors = stack([F.make_prior(p0, m, v) for p0, m, v in zip(pose0, mean, var, strict=True)])
     return jax.tree.map(jnp.asarray, priors), jax.tree.map(jnp.asarray, obss), models, betas
 
@@ -226,6 +230,11 @@ def _check_log(it, path: str, warn: Callable[[str], None], key=None):
         cams = [it.cameras[n].to_camera() for n in ("view0", "view1", "view2")]
         key = jax.random.PRNGKey(0) if key is None else key
         it = it._replace(cloud=object_cloud(cams, it.view_depth, key, n_points=CLOUD_POINTS))
+    if np.asarray(it.robot_joints).size:
+        try:
+            robots.asset_dir()  # the robot models mask the arm (build_inputs)
+        except InputError as e:
+            raise InputError(f"{path}: /steps/robot_joints: {e}") from None
     name = f"{path}: /initial_views/cloud"
     validate_cloud(it.cloud, name=name)
     msg = unit_warning(it.cloud, name=name)

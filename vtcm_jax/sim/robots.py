@@ -38,9 +38,12 @@ Scene (built with ``mujoco.MjSpec``):
 
 Every robot geom (links and gripper; the visual-only meshes are dropped unless ``visual=True``,
 as no GL renderer uses them) has ``contype = conaffinity = 0`` and geom group ``GROUP_ROBOT`` =
-5: nothing of the robots collides, and the cameras' rays
-(groups 0-2, :data:`vtcm_jax.sim.scene.RAY_GROUPS`) see only the object, the table and the pad,
-as in the MJX scene. The pad is the only robot geom that touches anything (the object's shape
+5: nothing of the robots collides. The initial views' rays (groups 0-2,
+:data:`vtcm_jax.sim.scene.RAY_GROUPS`) see the object, the table and the pad, as in the MJX
+scene; the push images' rays also see the robots (:data:`ARM_RAY_GROUPS`), so the gripper and
+wrist above the pad hide part of the object (a fifth to a third of its pixels over a push),
+and each log holds the joint path (``robot_joints``) from which :func:`arm_masks` masks them
+out of the likelihood. The pad is the only robot geom that touches anything (the object's shape
 geom, contact bit 2).
 
 Cartesian controller (UR5e), run at every 5 ms physics step (the logs stay at 10 Hz): the
@@ -91,7 +94,7 @@ from vtcm_jax.geometry import camera as cam_mod
 from vtcm_jax.geometry.rotations import yaw_quat
 from vtcm_jax.io.logs import CAMERA_NAMES, CameraRecord, Interaction
 from vtcm_jax.sim import rollout, scene, sensors
-from vtcm_jax.sim.objects import ObjectSpec
+from vtcm_jax.sim.objects import ObjectSpec, box
 
 ROBOT_CHOICES = ("none", "ur5e-panda")
 MISSING = ("the ur5e-panda variant needs robot models: pip install 'vtcm-jax[robots]' "
@@ -99,7 +102,12 @@ MISSING = ("the ur5e-panda variant needs robot models: pip install 'vtcm-jax[rob
 FILES = {"ur5e": "robots/ur5e/robot.xml", "panda": "robots/panda/robot.xml",
          "gripper": "grippers/robotiq_gripper_85.xml"}
 
-GROUP_ROBOT = 5  # geom group of every robot geom: not seen by the camera rays
+GROUP_ROBOT = 5  # geom group of every robot geom
+# what the push images see: the scene's ray groups and the robots, whose arm hides part of the
+# object (masked from the logged joint path, :func:`arm_masks`); the initial views see no robot
+ARM_RAY_GROUPS = tuple(int(g or i == GROUP_ROBOT) for i, g in enumerate(scene.RAY_GROUPS))
+ROBOT_ONLY = tuple(int(i == GROUP_ROBOT) for i in range(6))
+ARM_MARGIN_PX = 1  # px, the arm's mask grown by this (pixel centres grazing its rim)
 UR5E_BASE = (0.0, 0.55, 0.0)  # m, on the table, facing -y
 UR5E_YAW = -np.pi / 2
 PANDA_BASE = (0.0, -0.80, 0.0)  # m, facing +y (behind the observation camera)
@@ -458,17 +466,49 @@ def site_camera(rs: RobotScene, d):
                                z_near=obs.z_near, z_far=obs.z_far)
 
 
-def depth_images(rs: RobotScene, qpos, cams) -> np.ndarray:
+def depth_images(rs: RobotScene, qpos, cams, *, arm: bool = False) -> np.ndarray:
     """Camera-frame depth ``[F, H, W]`` (float32, m, 0 where the first hit is not the object's
     shape geom) of the states ``qpos [F, nq]``, by ``mj_multiRay`` through the pixel centres of
     ``cams`` (one Camera for every frame, or a list of F); rays see geom groups
-    :data:`vtcm_jax.sim.scene.RAY_GROUPS` (object, table, pad; never the robots)."""
+    :data:`vtcm_jax.sim.scene.RAY_GROUPS` (object, table, pad) and, with ``arm``, the robots
+    (:data:`ARM_RAY_GROUPS`: where the arm is in front, the object is hidden)."""
 
     return rollout.ray_depth(rs.model, mujoco.MjData(rs.model), rs.shape_geom, qpos, cams,
-                             scene.RAY_GROUPS)
+                             ARM_RAY_GROUPS if arm else scene.RAY_GROUPS)
+
+
+def joint_path(rs: RobotScene, qpos) -> np.ndarray:
+    """The robots' joints ``[F, 13]`` (rad: the UR5e's 6, then the Panda's 7) of the states
+    ``qpos [F, nq]``: what a log's ``robot_joints`` holds."""
+    return np.asarray(qpos)[:, np.concatenate([rs.ur_q, rs.pa_q])].astype(np.float32)
+
+
+def _grow(mask, px: int):
+    """``mask [F, H, W]`` dilated by ``px`` pixels (a square structuring element)."""
+    out = mask.copy()
+    H, W = mask.shape[1:]
+    for di in range(-px, px + 1):
+        for dj in range(-px, px + 1):
+            src = mask[:, max(0, -di):H - max(0, di), max(0, -dj):W - max(0, dj)]
+            out[:, max(0, di):H - max(0, -di), max(0, dj):W - max(0, -dj)] |= src
+    return out
+
+
+def arm_masks(joints, cam, *, margin_px: int = ARM_MARGIN_PX) -> np.ndarray:
+    """Pixels ``[F, H, W]`` (bool) of camera ``cam`` that the robots cover at the logged
+    joints ``joints [F, 13]`` (rad, :func:`joint_path`): the robot model alone ray cast at each
+    state, as a robot's self-filter renders its own model, grown by ``margin_px``. Needs the
+    robot models (``pip install 'vtcm-jax[robots]'``); the object plays no part."""
+    joints = np.asarray(joints, np.float64)
+    rs = _scene_cached(_MASK_OBJECT, scene.MU_R, False)
+    q = np.tile(rs.data.qpos, (len(joints), 1))
+    q[:, rs.ur_q], q[:, rs.pa_q] = joints[:, :len(rs.ur_q)], joints[:, len(rs.ur_q):]
+    geoms, _ = rollout.ray_hits(rs.model, mujoco.MjData(rs.model), q, cam, ROBOT_ONLY)
+    return _grow(geoms >= 0, margin_px)
 
 
 _SCENES: dict = {}  # the last few compiled scenes, by object spec
+_MASK_OBJECT = box("mask", (0.01, 0.01, 0.01), 0.1)  # arm_masks' scene: the object is not seen
 
 
 def _scene_cached(obj: ObjectSpec, mu_r: float, visual: bool) -> RobotScene:
@@ -483,13 +523,17 @@ def _scene_cached(obj: ObjectSpec, mu_r: float, visual: bool) -> RobotScene:
 def run_pushes(specs, pushes, *, key, duration=5.0, dt=rollout.DT, speed=0.025,
                images: bool = True, sigma_force=0.0, sigma_depth=0.0, n_points=2000,
                progress=None, visual: bool = False, perception: str = "oracle",
-               force_sensor: sensors.ForceSensorParams | None = None, **_ignored):
+               force_sensor: sensors.ForceSensorParams | None = None, arm_in_view: bool = True,
+               **_ignored):
     """As :func:`vtcm_jax.sim.dataset.run_pushes` for the robot scene: yields ``(push,
     Interaction)`` one push at a time (CPU MuJoCo, no batches; a ``batch`` keyword is
     accepted and ignored). One scene is compiled per object. ``key`` drives the sensor noise and
     the cloud subsampling. ``force_sensor``: as in the MJX runner (approach window logged,
     readings untared). ``perception``: only ``"oracle"`` here (the robot's whole-scene views,
-    arms included, are not modelled yet); ``"realistic"`` raises InputError."""
+    arms included, are not modelled yet); ``"realistic"`` raises InputError. ``arm_in_view``
+    (default): the push images see the arm, which hides part of the object; each log holds the
+    joint path (``robot_joints``) from which :func:`arm_masks` masks those pixels. False: the
+    arm is invisible to the camera (the ablation)."""
     if perception != "oracle":
         raise InputError("perception: only 'oracle' views are available in the robot scene")
     asset_dir()  # fail early, with the install hint
@@ -510,7 +554,7 @@ def run_pushes(specs, pushes, *, key, duration=5.0, dt=rollout.DT, speed=0.025,
         views = cam_mod.initial_view_cameras(tuple(float(v) for v in p.pose0[:2]))
         T = len(forces)
         if images:
-            Z = jnp.asarray(depth_images(rs, r.qpos[1:], obs))
+            Z = jnp.asarray(depth_images(rs, r.qpos[1:], obs, arm=arm_in_view))
             img = rollout.depth_observation(obs, Z)
             if sigma_depth > 0:
                 noise = sigma_depth / (obs.z_far - obs.z_near) * jax.random.normal(k_i, img.shape)
@@ -534,7 +578,8 @@ def run_pushes(specs, pushes, *, key, duration=5.0, dt=rollout.DT, speed=0.025,
             duration=float(duration), dt=float(dt), images=img, forces=forces,
             time=((np.arange(T) + 1) * dt).astype(np.float32),
             pusher=r.pusher.astype(np.float32), pusher_radius=scene.PUSHER_RADIUS,
-            approach_forces=approach)
+            approach_forces=approach, simulator="mujoco", robot="ur5e-panda",
+            robot_joints=joint_path(rs, r.qpos))
         yield p, inter
         if progress is not None:
             progress(1)

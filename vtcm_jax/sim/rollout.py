@@ -328,20 +328,20 @@ def _camera_rays(cam: cam_mod.Camera):
             rays @ np.asarray(cam.R_cw, np.float64)[2])
 
 
-def ray_depth(m, d, shape_geom: int, qpos, cams, groups=None) -> np.ndarray:
-    """Camera-frame depth ``[F, H, W]`` (float32, m, 0 where the first hit is not geom
-    ``shape_geom``) of the CPU MuJoCo model ``m`` (data ``d``) at the states ``qpos [F, nq]``:
-    ``mj_kinematics``, then ``mj_multiRay`` through the pixel centres of ``cams`` (a list of F
-    Cameras, or one for every frame) seeing the geom ``groups`` (default: the scene's ray
-    groups). Host-side: the frames are a Python loop, the pixels one C call each."""
+def ray_hits(m, d, qpos, cams, groups=None) -> tuple[np.ndarray, np.ndarray]:
+    """First hits ``(geom [F, H, W] int32, -1: none; depth [F, H, W] float32, camera-frame
+    z in m, 0: none)`` of the CPU MuJoCo model ``m`` (data ``d``) at the states ``qpos
+    [F, nq]``: ``mj_kinematics``, then ``mj_multiRay`` through the pixel centres of ``cams`` (a
+    list of F Cameras, or one for every frame) seeing the geom ``groups`` (default: the scene's
+    ray groups). Host-side: the frames are a Python loop, the pixels one C call each."""
 
     qpos = np.asarray(qpos, np.float64)
     if len(qpos) == 0:
-        raise ValueError("ray_depth needs at least one frame")
+        raise ValueError("ray casting needs at least one frame")
     if isinstance(cams, cam_mod.Camera):
         cams = [cams] * len(qpos)
     groups = _RAY_GROUPS if groups is None else np.asarray(groups, np.uint8)
-    out = None
+    geoms = depth = None
     last = None
     for f, (q, cam) in enumerate(zip(qpos, cams, strict=True)):
         if cam is not last:  # consecutive frames of one push share the camera
@@ -349,15 +349,24 @@ def ray_depth(m, d, shape_geom: int, qpos, cams, groups=None) -> np.ndarray:
             n = len(rays)
             gid, dist = np.zeros(n, np.int32), np.zeros(n, np.float64)
             last = cam
-        if out is None:
-            out = np.zeros((len(qpos), cam.height, cam.width), np.float32)
+        if geoms is None:
+            geoms = np.full((len(qpos), cam.height, cam.width), -1, np.int32)
+            depth = np.zeros((len(qpos), cam.height, cam.width), np.float32)
         d.qpos[:] = q
         mujoco.mj_kinematics(m, d)
         mujoco.mj_multiRay(m, d, origin, rays.reshape(-1), groups, 1, -1, gid, dist, None,
                            n, 1e3)
-        hit = (gid == shape_geom) & (dist > 0)
-        out[f] = np.where(hit, dist * zs, 0.0).reshape(cam.height, cam.width)
-    return out
+        hit = (gid >= 0) & (dist > 0)
+        geoms[f] = np.where(hit, gid, -1).reshape(cam.height, cam.width)
+        depth[f] = np.where(hit, dist * zs, 0.0).reshape(cam.height, cam.width)
+    return geoms, depth
+
+
+def ray_depth(m, d, shape_geom: int, qpos, cams, groups=None) -> np.ndarray:
+    """Camera-frame depth ``[F, H, W]`` (float32, m, 0 where the first hit is not geom
+    ``shape_geom``) of :func:`ray_hits`."""
+    geoms, depth = ray_hits(m, d, qpos, cams, groups)
+    return np.where(geoms == shape_geom, depth, 0.0).astype(np.float32)
 
 
 def depth_images_cpu(group: SimGroup, i: int, qpos, cams: list) -> np.ndarray:
