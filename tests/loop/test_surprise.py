@@ -32,9 +32,13 @@ def test_literal_form_cannot_reach_threshold_for_plausible_masses():
 
 
 def test_threshold_and_first_object():
-    add = np.asarray(surprise.should_add(np.array([0.99, 1.0, 3.0, 0.0]), np.array([5, 5, 5, 0])))
+    add = np.asarray(surprise.should_add(np.array([0.99, 1.0, 3.0, 0.0]), np.array([5, 5, 5, 0]),
+                                         alpha=1.0))
     assert add.tolist() == [False, True, True, True]
     assert float(surprise.data_fraction(add)) == 0.75
+    a = surprise.ALPHA  # the default threshold: at it, added; just below, not
+    at = np.asarray(surprise.should_add(np.array([0.99 * a, a]), np.array([5, 5])))
+    assert at.tolist() == [False, True]
     assert float(surprise.data_fraction(np.zeros(0, bool))) == 0.0
     with pytest.raises(InputError, match="form"):
         surprise.surprise(0.1, 0.2, 0.3, form="kl")
