@@ -39,9 +39,9 @@ import shapegen  # noqa: E402
 from harness import Bench  # noqa: E402
 
 from vtcm_jax import filter as F  # noqa: E402
-from vtcm_jax.util import compile_cache  # noqa: E402
 from vtcm_jax.pipelines import demo as X  # noqa: E402
 from vtcm_jax.sim import objects, scene, sensors  # noqa: E402
+from vtcm_jax.util import compile_cache  # noqa: E402
 
 ARMS = {
     "realistic": dict(perception="realistic", force_sensor="ft300"),

@@ -34,11 +34,11 @@ import shapegen  # noqa: E402
 from harness import Bench  # noqa: E402
 
 from vtcm_jax import shape  # noqa: E402
-from vtcm_jax.util import compile_cache  # noqa: E402
 from vtcm_jax.geometry import camera as cam_mod  # noqa: E402
 from vtcm_jax.io import clouds as pointcloud  # noqa: E402
 from vtcm_jax.shape import segmentation as seg_mod  # noqa: E402
 from vtcm_jax.sim import dataset, objects, scene, views  # noqa: E402
+from vtcm_jax.util import compile_cache  # noqa: E402
 
 MODES = ("oracle", "oracle_noisy", "realistic")
 

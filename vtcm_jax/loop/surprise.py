@@ -16,9 +16,10 @@ With the GP prior ``N(mu_0, sigma_0^2)`` on the object's mass and the filter's f
 The object is added when ``surprise >= alpha`` or when the dataset is empty (A9: the first
 object is always added). The default, Mahalanobis with ``alpha = 0.5``, is the choice of
 ``benchmarks/cross_modal.py``'s sweep (Mahalanobis 0.25 / 0.5 / 1, Bayesian 2 / 3 / 4 nats) on
-seeds 5 and 6 of paper30 and household, which the reported figures (seeds 0-4) do not use, by
-a rule fixed before it ran: of the settings whose surprise GP kept at most 60 % of the
-objects, the lowest mean ratio of its MSE after 15 objects to the all-points GP's. All functions are jnp code that broadcasts over objects.
+seeds 5 and 6 of paper30 and household, which the reported figures (seeds 0-4) do not use, by a
+rule fixed before it ran: of the settings whose surprise GP kept at most 60 % of the objects,
+the lowest mean ratio of its MSE after 15 objects to the all-points GP's. All functions are jnp
+code that broadcasts over objects.
 """
 
 from __future__ import annotations

@@ -4,14 +4,14 @@ Each log (:mod:`vtcm_jax.io.logs`) is turned into the filter's inputs: its initi
 fitted with EMS (one batched call per chunk), the fitted superquadric and pose give the push
 model and the renderer's reference pose, the measured pusher path gives the contact path, and
 the logged images and forces the observations (tared by the log's zero-load approach readings
-when it has them; the pixels that the pad and, in a robot log, the arm cover are masked). A log whose ``view_depth`` holds the raw whole-scene views (``perception =
-realistic``) is segmented here (:func:`vtcm_jax.shape.segmentation.object_cloud`, keyed by the
-log's id) and that cloud, outliers and all, is fitted; an oracle log's logged cloud is used as it
-is. The dual filter then runs on the whole chunk as
-one jitted, vmapped call (:func:`vtcm_jax.filter.estimator.estimate_batch`); chunks have a fixed
-size
-(the last is padded), so every chunk reuses one compiled program, and with several devices the
-chunk's batch axis is sharded over them (:mod:`vtcm_jax.util.sharding`).
+when it has them; the pixels that the pad and, in a robot log, the arm cover are masked). A log
+whose ``view_depth`` holds the raw whole-scene views (``perception = realistic``) is segmented
+here (:func:`vtcm_jax.shape.segmentation.object_cloud`, keyed by the log's id) and that cloud,
+outliers and all, is fitted; an oracle log's logged cloud is used as it is. The dual filter then
+runs on the whole chunk as one jitted, vmapped call
+(:func:`vtcm_jax.filter.estimator.estimate_batch`); chunks have a fixed size (the last is
+padded), so every chunk reuses one compiled program, and with several devices the chunk's batch
+axis is sharded over them (:mod:`vtcm_jax.util.sharding`).
 
 Priors on mass: ``flat`` (the paper's N(0.5, 0.25^2)), a CM-GP (:mod:`vtcm_jax.cmgp`) fitted to
 a dataset of (shape, mass) pairs, or one fixed Gaussian.

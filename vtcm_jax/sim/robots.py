@@ -41,10 +41,10 @@ as no GL renderer uses them) has ``contype = conaffinity = 0`` and geom group ``
 5: nothing of the robots collides. The initial views' rays (groups 0-2,
 :data:`vtcm_jax.sim.scene.RAY_GROUPS`) see the object, the table and the pad, as in the MJX
 scene; the push images' rays also see the robots (:data:`ARM_RAY_GROUPS`), so the gripper and
-wrist above the pad hide part of the object (a fifth to a third of its pixels over a push),
-and each log holds the joint path (``robot_joints``) from which :func:`arm_masks` masks them
-out of the likelihood. The pad is the only robot geom that touches anything (the object's shape
-geom, contact bit 2).
+wrist above the pad hide part of the object (a quarter to two thirds of its pixels in the
+pushes tried), and each log holds the joint path (``robot_joints``) from which
+:func:`arm_masks` masks them out of the likelihood. The pad is the only robot geom that
+touches anything (the object's shape geom, contact bit 2).
 
 Cartesian controller (UR5e), run at every 5 ms physics step (the logs stay at 10 Hz): the
 desired pad centre is ``start + direction * speed * t`` (``start`` = contact point minus
