@@ -1,6 +1,8 @@
-"""The surprise rule's default, chosen on analytic study sets whose seeds no figure reports.
+"""A second check of the surprise rule's default, on analytic study sets whose seeds no figure
+reports (the default itself comes from ``cross_modal.py --sweep-seeds`` on the built-in sets;
+this script has not been run to the end: the study's programs hung XLA's CPU pool before).
 
-Runs :func:`vtcm_jax.study.run_cell` for every (form, alpha) of ``cross_modal.GRID`` on the
+Runs :func:`vtcm_jax.pipelines.study.run_cell` for every (form, alpha) of ``cross_modal.GRID`` on the
 cells ``--cells`` (s_ln_density:sigma_force pairs) with the study seeds from ``--seed`` (default
 1000; the reported study and demo figures use seeds 0-4), and applies the rule fixed before it
 ran (:func:`cross_modal.choose`: among the rules whose surprise GP keeps <= 60 % of the objects,
