@@ -2,12 +2,13 @@
 reports (the default itself comes from ``cross_modal.py --sweep-seeds`` on the built-in sets;
 this script has not been run to the end: the study's programs hung XLA's CPU pool before).
 
-Runs :func:`vtcm_jax.pipelines.study.run_cell` for every (form, alpha) of ``cross_modal.GRID`` on the
-cells ``--cells`` (s_ln_density:sigma_force pairs) with the study seeds from ``--seed`` (default
-1000; the reported study and demo figures use seeds 0-4), and applies the rule fixed before it
-ran (:func:`cross_modal.choose`: among the rules whose surprise GP keeps <= 60 % of the objects,
-the lowest ratio of its final MSE to the all-points GP's). Writes choose_surprise.json outside
-the tree (``--out``, default $XDG_DATA_HOME/vtcm_jax/bench/DATE-TIME).
+Runs :func:`vtcm_jax.pipelines.study.run_cell` for every (form, alpha) of ``cross_modal.GRID``
+on the cells ``--cells`` (s_ln_density:sigma_force pairs) with the study seeds from ``--seed``
+(default 1000; the reported study and demo figures use seeds 0-4), and applies the rule fixed
+before it ran (:func:`cross_modal.choose`: among the rules whose surprise GP keeps <= 60 % of
+the objects, the lowest ratio of its final MSE to the all-points GP's). Writes
+choose_surprise.json outside the tree (``--out``, default
+$XDG_DATA_HOME/vtcm_jax/bench/DATE-TIME).
 
     python benchmarks/choose_surprise.py --cells 0.33:0.5,0.67:0.5 --seeds 5
 """
