@@ -88,6 +88,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from scipy import ndimage
 
 from vtcm_jax.errors import InputError
 from vtcm_jax.geometry import camera as cam_mod
@@ -483,17 +484,6 @@ def joint_path(rs: RobotScene, qpos) -> np.ndarray:
     return np.asarray(qpos)[:, np.concatenate([rs.ur_q, rs.pa_q])].astype(np.float32)
 
 
-def _grow(mask, px: int):
-    """``mask [F, H, W]`` dilated by ``px`` pixels (a square structuring element)."""
-    out = mask.copy()
-    H, W = mask.shape[1:]
-    for di in range(-px, px + 1):
-        for dj in range(-px, px + 1):
-            src = mask[:, max(0, -di):H - max(0, di), max(0, -dj):W - max(0, dj)]
-            out[:, max(0, di):H - max(0, -di), max(0, dj):W - max(0, -dj)] |= src
-    return out
-
-
 def arm_masks(joints, cam, *, margin_px: int = ARM_MARGIN_PX) -> np.ndarray:
     """Pixels ``[F, H, W]`` (bool) of camera ``cam`` that the robots cover at the logged
     joints ``joints [F, 13]`` (rad, :func:`joint_path`): the robot model alone ray cast at each
@@ -504,7 +494,10 @@ def arm_masks(joints, cam, *, margin_px: int = ARM_MARGIN_PX) -> np.ndarray:
     q = np.tile(rs.data.qpos, (len(joints), 1))
     q[:, rs.ur_q], q[:, rs.pa_q] = joints[:, :len(rs.ur_q)], joints[:, len(rs.ur_q):]
     geoms, _ = rollout.ray_hits(rs.model, mujoco.MjData(rs.model), q, cam, ROBOT_ONLY)
-    return _grow(geoms >= 0, margin_px)
+    if margin_px <= 0:
+        return geoms >= 0
+    square = np.ones((1, 2 * margin_px + 1, 2 * margin_px + 1), bool)  # per frame, not across
+    return ndimage.binary_dilation(geoms >= 0, structure=square)
 
 
 _SCENES: dict = {}  # the last few compiled scenes, by object spec
