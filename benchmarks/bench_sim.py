@@ -1,7 +1,8 @@
 """Simulated 5 s MJX pushes per second (physics only, and with the 50 observation images).
 
-The boxes of paper30 (every object shares one compiled program; sizes and masses are data);
-batch elements cycle through the boxes and push through the centre.
+The 30 paper30 objects (every object shares one compiled program; sizes and masses are data);
+batch elements cycle through them and push through the centre. Images: mjx.ray on the device
+(primitives and padded ray meshes), in the same run as the physics.
 
     python benchmarks/bench_sim.py [--sizes 1,30,1000] [--duration 5] [--no-images] [--quick]
                                    [--repeats 3]
@@ -37,7 +38,7 @@ def main(argv=None):
     from vtcm_jax.sim.dataset import boundary_push
     from vtcm_jax.sim.objects import paper30
 
-    specs = [s for s in paper30() if s.geom == "box"]
+    specs = paper30()
     group = rollout.make_group(specs)
     steps = int(round(duration / rollout.DT))
     n_sub = int(round(rollout.DT / float(group.mjm.opt.timestep)))
@@ -58,10 +59,10 @@ def main(argv=None):
         if not a.no_images:
             res = phys(group.stacked, group.height, pb)
             cams = rollout.stack_cameras([camera.observation_camera()] * B)
-            img = lambda stacked, obj, q, cams: rollout._observations(group, stacked, obj, q,
-                                                                      cams)
-            ci, ri = bench.time_jax(img, group.stacked, pb.obj, res.qpos[:, 1:], cams,
-                                    repeats=a.repeats)
+            img = lambda stacked, rays, obj, q, cams: rollout._observations(
+                group, stacked, rays, obj, q, cams, chunk=rollout.ray_chunk())
+            ci, ri = bench.time_jax(img, group.stacked, group.rays, pb.obj, res.qpos[:, 1:],
+                                    cams, repeats=a.repeats)
             row.update(images_compile_s=ci, images_run_s=ri,
                        pushes_per_s_with_images=B / (r_s + ri))
             print(f"  images: compile_s={ci:.4g}, run_s={ri:.4g}, "

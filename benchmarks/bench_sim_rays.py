@@ -1,9 +1,9 @@
 """Observation images of simulated pushes: mjx.ray (device, compiled) vs mj_multiRay (CPU, C).
 
-Boxes of paper30 (the type both casters handle), B pushes x T frames of 64 x 64 depth images at
-hand-made joint states (the object slides 2.5 mm per frame, the pad out of view). Reports the
-mjx.ray compile and run seconds and the mj_multiRay seconds (no compilation), and the largest
-depth-code difference between the two where both see the object.
+The 30 paper30 objects (mjx.ray: primitives and padded ray meshes), B pushes x T frames of
+64 x 64 depth images at hand-made joint states (the object slides 2.5 mm per frame, the pad out
+of view). Reports the mjx.ray compile and run seconds and the mj_multiRay seconds (no
+compilation), and the largest depth-code difference between the two where both see the object.
 
     python benchmarks/bench_sim_rays.py [--sizes 1,30] [--frames 50] [--quick]
 """
@@ -37,7 +37,7 @@ def main(argv=None):
     from vtcm_jax.sim import rollout
     from vtcm_jax.sim.objects import paper30
 
-    specs = [s for s in paper30() if s.geom == "box"]
+    specs = paper30()
     group = rollout.make_group(specs)
     bench = Bench("bench_sim_rays")
     for B in sizes:
@@ -48,9 +48,10 @@ def main(argv=None):
         q[:, :, 0], q[:, :, 3], q[:, :, 4:6] = t[None], yaw[:, None], 0.6
         cams = rollout.stack_cameras([camera.observation_camera()] * B)
         qj, oj = jnp.asarray(q, jnp.float32), jnp.asarray(obj, jnp.int32)
-        img = lambda stacked, o, qq, c: rollout._observations(group, stacked, o, qq, c)
-        c_s, r_s = bench.time_jax(img, group.stacked, oj, qj, cams, repeats=3)
-        ref = np.asarray(img(group.stacked, oj, qj, cams))
+        img = lambda stacked, rays, o, qq, c: rollout._observations(
+            group, stacked, rays, o, qq, c, chunk=rollout.ray_chunk())
+        c_s, r_s = bench.time_jax(img, group.stacked, group.rays, oj, qj, cams, repeats=3)
+        ref = np.asarray(img(group.stacked, group.rays, oj, qj, cams))
         res = rollout.PushResult(None, None, None, jnp.concatenate([qj[:, :1], qj], 1))
         t0 = time.perf_counter()
         cpu = np.asarray(rollout.observations(group, oj, res, cams, method="cpu"))

@@ -2,7 +2,8 @@
 
 MJX compiles slowly on a CPU, so one module fixture runs the push program once (two boxes, two
 1.5 s pushes, observation images and initial views) and the CLI test reuses those shapes. The
-cylinder tests need no MJX program: images come from CPU MuJoCo's mj_multiRay.
+device caster (mjx.ray) is checked against the host caster (mj_multiRay) on every paper30
+object.
 """
 
 from __future__ import annotations
@@ -19,7 +20,7 @@ import pytest
 from vtcm_jax.cli import main
 from vtcm_jax.geometry import camera as cam_mod
 from vtcm_jax.io.logs import read_interaction
-from vtcm_jax.sim import dataset, rollout, scene
+from vtcm_jax.sim import dataset, objects, rollout, scene
 from vtcm_jax.sim.objects import cylinder, paper30, parse_spec
 
 DURATION = 1.5
@@ -202,8 +203,8 @@ def _qpos(pose, pusher_xy=(0.6, 0.6)):
 
 
 def test_cylinder_views_and_observations_are_not_blank():
-    """mjx.ray lacks cylinders: the CPU caster gives a cloud on the cylinder's surface and
-    non-blank observation images (pad out of view: background elsewhere)."""
+    """On the CPU (method "auto": the host caster, the true cylinder) a cloud on the cylinder's
+    surface and non-blank observation images (pad out of view: background elsewhere)."""
     from vtcm_jax.pipelines.demo import _initial_clouds
 
     spec = cylinder("can", 0.033, 0.061, 0.37)
@@ -264,9 +265,49 @@ def test_cpu_rays_match_mjx_ray_on_a_box(sim):
                                                     method=method))
     assert (rollout._observations._cache_size(), rollout._views._cache_size(),
             rollout._encode_batch._cache_size()) == (n_obs, n_views, n_enc)
-    with pytest.raises(ValueError, match="box and ellipsoid"):
-        rollout.observations(rollout.group_objects([cylinder("c", 0.03, 0.03, 0.1)])[0][1],
-                             jnp.array([0]), res, cams, method="mjx")
+    # a mesh over the ray-mesh budget: no mjx.ray, a clear error naming it; "auto" uses the host
+    ball = objects._mesh("ball", _sphere_points(400), 0.2)
+    big = rollout.group_objects([ball])[0][1]
+    assert not big.mjx_rays[0]
+    with pytest.raises(ValueError, match="cannot cast ball.*budget"):
+        one = rollout.PushResult(None, None, None, res.qpos[:1])
+        rollout.observations(big, jnp.array([0]), one,
+                             rollout.stack_cameras([cam_mod.observation_camera()]), method="mjx")
+
+
+def _sphere_points(n, r=0.04):
+    """``n`` points on a sphere (a Fibonacci lattice): a convex hull of ``2 n - 4`` triangles."""
+    k = np.arange(n) + 0.5
+    z, a = 1 - 2 * k / n, np.pi * (1 + 5**0.5) * k
+    return r * np.c_[np.sqrt(1 - z * z) * np.cos(a), np.sqrt(1 - z * z) * np.sin(a), z]
+
+
+def test_mjx_ray_matches_the_host_caster_on_every_paper30_object():
+    """Device images (mjx.ray: primitives and the padded ray meshes, one program) against the
+    host caster (mj_multiRay on the true primitive or mesh) for every paper30 object at a
+    random pose, the pad beside it: depth code within 1e-3 on pixels at least 2 pixels inside
+    the host silhouette, silhouette IoU >= 0.98."""
+    from scipy.ndimage import binary_erosion
+
+    specs = paper30()
+    (idx, group), = rollout.group_objects(specs)
+    assert group.mjx_rays.all()
+    rng = np.random.default_rng(7)
+    n = len(specs)
+    poses = np.c_[rng.uniform(-0.03, 0.03, (n, 2)), rng.uniform(-np.pi, np.pi, n)]
+    pads = poses[:, :2] + [0.0, -0.09]  # in view, in front of the object
+    q = np.stack([[_qpos(p, pad)] * 2 for p, pad in zip(poses, pads, strict=True)])
+    res = rollout.PushResult(None, None, None, jnp.asarray(q, jnp.float32))
+    cams = rollout.stack_cameras([cam_mod.observation_camera()] * n)
+    obj = jnp.arange(n)
+    host = np.asarray(rollout.observations(group, obj, res, cams, method="cpu"))[:, 0]
+    dev = np.asarray(rollout.observations(group, obj, res, cams, method="mjx"))[:, 0]
+    for s, a, b in zip(specs, host, dev, strict=True):
+        A, B = a > 0, b > 0
+        assert A.sum() > 300, s.name
+        assert (A & B).sum() / (A | B).sum() >= 0.98, s.name
+        inner = binary_erosion(A, iterations=2)
+        assert np.abs(a - b)[inner].max() <= 1e-3, s.name
 
 
 def test_paper30_shares_one_program():

@@ -22,14 +22,18 @@ views give world points of the object (the first hits on its shape geom). Two ca
 * ``"cpu"``: ``mujoco.mj_multiRay`` (C) on the ``"mujoco"`` scene variant (true shape geom)
   after ``mj_kinematics`` at the simulated ``qpos``; geom groups shape / table / pusher, static
   geoms included. Works for every geom type, needs no compilation; a host loop over frames.
-* ``"mjx"``: :func:`mujoco.mjx.ray` on the device (vmapped over pixels and frames), for boxes
-  and ellipsoids only (MJX 3.17's ray has no cylinder, and the ``"mjx"`` variant carries no
-  true meshes).
+* ``"mjx"``: :func:`mujoco.mjx.ray` on the device, one program for a whole batch (vmapped
+  over pixels, mapped over frames and pushes in chunks of ``RAY_CHUNK`` frames). It casts the
+  box and ellipsoid primitives and, for every other object, the ray mesh ``r_mesh`` of the
+  ``"mjx"`` variant (MJX 3.17's ray has no cylinder): :func:`vtcm_jax.sim.scene.ray_mesh`, padded
+  to one size, whose vertices and faces :func:`make_group` makes model data (stacked per object
+  like the other varying fields), so one compiled program serves every object.
 
-``method="auto"`` uses ``"mjx"`` on an accelerator when every object of the batch allows it,
-else ``"cpu"``: on a CPU the C caster, with nothing to compile, wins for the one call per shape
-batch that ``vtcm demo`` and ``vtcm simulate`` make, and the two agree to 1e-5 in the depth
-code (timings: benchmarks/README.md, "Figures moved from docstrings").
+``method="auto"`` uses ``"mjx"`` on an accelerator when every object of the batch allows it
+(all but meshes over the ray-mesh budget), else ``"cpu"``: on a CPU the C caster, with nothing
+to compile, wins for the one call per shape batch that ``vtcm demo`` and ``vtcm simulate``
+make. The two agree to 1e-4 in the depth code (tests/sim/test_sim.py; timings:
+benchmarks/README.md).
 """
 
 from __future__ import annotations
@@ -48,6 +52,10 @@ from vtcm_jax.sim import scene
 from vtcm_jax.sim.objects import ObjectSpec
 
 DT = 0.1  # s, control / sensor period
+# frames per mjx.ray call: a frame's 4,096 rays x 512 triangles, a chunk's intermediates ~0.1 GB
+# a frame; more frames per call keep a GPU busy, fewer bound the memory of a CPU
+RAY_CHUNK = {"cpu": 8}
+RAY_CHUNK_DEFAULT = 64
 
 
 class PushBatch(NamedTuple):
@@ -71,7 +79,7 @@ class PushResult(NamedTuple):
 class SimGroup:
     """Objects sharing one compiled MJX program. Build with :func:`make_group`."""
 
-    def __init__(self, specs, mjms, treedef, const_leaves, stacked, varying):
+    def __init__(self, specs, mjms, treedef, const_leaves, stacked, varying, rays, mjx_rays):
 
         self.specs = list(specs)
         self.mjm = mjms[0]
@@ -80,12 +88,14 @@ class SimGroup:
         self.const_leaves = const_leaves
         self.stacked = stacked  # tuple of [n_obj, ...] arrays
         self.varying = varying  # leaf indices that vary
+        # ray meshes: vertices [n_obj, NV, 3] (m, body frame), faces [n_obj, NF, 3]
+        self.rays = rays
         self.height = jnp.asarray([scene.bottom_height(s) for s in specs], jnp.float32)
         gid = lambda m, n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)
-        # geoms that mjx.ray may report as the object (the unused one is parked out of view)
-        self.ray_geoms = (gid(self.mjm, "c_box"), gid(self.mjm, "c_ell"))
+        # geoms that mjx.ray may report as the object (the unused ones are parked out of view)
+        self.ray_geoms = tuple(gid(self.mjm, n) for n in ("c_box", "c_ell", "r_mesh"))
         self.spin_joint = mujoco.mj_name2id(self.mjm, mujoco.mjtObj.mjOBJ_JOINT, "spin")
-        self.mjx_rays = np.array([s.geom in ("box", "ellipsoid") for s in specs])
+        self.mjx_rays = np.array(mjx_rays, bool)
         self._render = [None] * len(specs)  # CPU MuJoCo ("mujoco" variant), built when needed
 
     def render_model(self, i: int):
@@ -122,7 +132,13 @@ def make_group(specs: list[ObjectSpec]) -> SimGroup:
         # which contact geoms sit at the origin differs by object, so compute every frame
         m.geom_sameframe[:] = 0
         m.opt.iterations, m.opt.ls_iterations = scene.ITERATIONS, scene.LS_ITERATIONS
-    models = [mjx.put_model(m) for m in mjms]
+    models, meshes, mjx_rays = [], [], []
+    for s, m in zip(specs, mjms, strict=True):
+        mx, mesh, ok = _with_ray_mesh(mjx.put_model(m), m, s)
+        models.append(mx)
+        meshes.append(mesh)
+        mjx_rays.append(ok)
+    rays = tuple(jnp.asarray(np.stack(x)) for x in zip(*meshes, strict=True))
     # a NumPy copy of geom_rbound kept for height-field collisions only (there are none here);
     # it is static metadata, so make it identical across the group
     ref = models[0]._impl.geom_rbound_hfield
@@ -142,7 +158,26 @@ def make_group(specs: list[ObjectSpec]) -> SimGroup:
             raise ValueError(f"static model field {i} differs between objects of one group")
         varying.append(i)
         stacked.append(jnp.stack(vals))
-    return SimGroup(specs, mjms, treedef, const, tuple(stacked), tuple(varying))
+    return SimGroup(specs, mjms, treedef, const, tuple(stacked), tuple(varying), rays, mjx_rays)
+
+
+def _with_ray_mesh(mx, m, spec: ObjectSpec):
+    """The MJX model ``mx`` of ``spec`` (compiled ``m``) with ``r_mesh`` at the body frame, or
+    parked for primitives and meshes over budget; and the object's ray mesh ``(vertices [NV, 3],
+    faces [NF, 3])`` (:func:`vtcm_jax.sim.scene.ray_mesh`; the placeholder when parked), which
+    :func:`depth_image` puts into the model: MJX keeps mesh arrays as static metadata, so they
+    cannot be stacked leaves. Returns ``(model, mesh, can mjx.ray cast the object)``."""
+    g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "r_mesh")
+    mesh = scene.ray_mesh(spec)
+    ok = spec.geom in ("box", "ellipsoid") or mesh is not None
+    if mesh is None:
+        mesh, pos = (m.mesh_vert.astype(np.float32), m.mesh_face), (0.0, 0.0, scene.PARK_Z)
+    else:
+        pos = (0.0, 0.0, 0.0)
+    mx = mx.replace(geom_pos=mx.geom_pos.at[g].set(jnp.asarray(pos, mx.geom_pos.dtype)),
+                    geom_quat=mx.geom_quat.at[g].set(jnp.asarray([1.0, 0, 0, 0],
+                                                                 mx.geom_quat.dtype)))
+    return mx, mesh, ok
 
 
 _GROUPS: dict = {}  # identical spec lists reuse one SimGroup, hence one compiled program
@@ -303,18 +338,21 @@ def _kinematics(group: SimGroup, leaves, qpos):
     return m, mjx.kinematics(m, d.replace(qpos=qpos))
 
 
-def depth_image(group: SimGroup, leaves, qpos, cam: cam_mod.Camera):
-    """Camera-frame depth ``Z [H, W]`` of a box or ellipsoid object by :func:`mujoco.mjx.ray`
-    on the ``"mjx"`` model (m; 0 where the first hit is not the object)."""
+def depth_image(group: SimGroup, leaves, qpos, cam: cam_mod.Camera, ray_mesh):
+    """Camera-frame depth ``Z [H, W]`` of the object by :func:`mujoco.mjx.ray` on the
+    ``"mjx"`` model (its primitive or ``ray_mesh`` ``(vertices [NV, 3], faces [NF, 3])``, one
+    object's slice of ``group.rays``; m, 0 where the first hit is not the object)."""
     from mujoco import mjx
 
     m, d = _kinematics(group, leaves, qpos)
+    # traced mesh arrays in MJX's static fields: fine here, where no jit boundary flattens m
+    m = m.replace(mesh_vert=ray_mesh[0], mesh_face=ray_mesh[1])
     rays = cam_mod.pixel_rays(cam).reshape(-1, 3)
     origin = cam.position
     dist, gid = jax.vmap(lambda v: mjx.ray(m, d, origin, v, geomgroup=scene.RAY_GROUPS))(rays)
     axis = cam.R_cw[2]  # optical axis in the world
     Z = dist * (rays @ axis)
-    hit = ((gid == group.ray_geoms[0]) | (gid == group.ray_geoms[1])) & (dist > 0)
+    hit = jnp.isin(gid, jnp.asarray(group.ray_geoms)) & (dist > 0)
     return jnp.where(hit, Z, 0.0).reshape(cam.height, cam.width)
 
 
@@ -381,7 +419,10 @@ def _use_mjx(group: SimGroup, obj, method: str) -> bool:
         raise ValueError(f"unknown ray method {method!r}")
     ok = bool(np.all(group.mjx_rays[np.asarray(obj)]))
     if method == "mjx" and not ok:
-        raise ValueError("mjx.ray handles box and ellipsoid objects only")
+        bad = [group.specs[i].name for i in np.unique(np.asarray(obj))
+               if not group.mjx_rays[i]]
+        raise ValueError(f"mjx.ray cannot cast {', '.join(bad)}: mesh over the ray-mesh budget "
+                         f"of {scene.RAY_FACES} triangles (use method='cpu')")
     return method == "mjx" or (method == "auto" and ok and jax.default_backend() != "cpu")
 
 
@@ -395,14 +436,29 @@ def depth_observation(cam: cam_mod.Camera, Z):
     return jnp.where(Z > 0, encode_depth(cam, Z), 0.0)
 
 
-@functools.partial(jax.jit, static_argnames=("group",))
-def _observations(group, stacked, obj, qpos, cam):
-    leaves = tuple(x[obj] for x in stacked)
+def ray_chunk() -> int:
+    """Frames per mjx.ray call on the default backend (``RAY_CHUNK``)."""
+    return RAY_CHUNK.get(jax.default_backend(), RAY_CHUNK_DEFAULT)
 
-    def one(lv, q, c):
-        return jax.vmap(lambda qq: depth_observation(c, depth_image(group, lv, qq, c)))(q)
 
-    return jax.vmap(one)(leaves, qpos, cam)
+def _cast_frames(group, stacked, rays, obj, qpos, cams, chunk, fn):
+    """``fn(camera, Z)`` of every frame: ``obj [F]``, ``qpos [F, 7]``, ``cams`` batched [F];
+    mapped over frames in chunks of ``chunk`` (each chunk vmapped)."""
+    def one(args):
+        o, q, c = args
+        take = lambda xs: tuple(x[o] for x in xs)
+        return fn(c, depth_image(group, take(stacked), q, c, take(rays)))
+
+    return jax.lax.map(one, (obj, qpos, cams), batch_size=chunk)
+
+
+@functools.partial(jax.jit, static_argnames=("group", "chunk"))
+def _observations(group, stacked, rays, obj, qpos, cam, chunk=RAY_CHUNK_DEFAULT):
+    B, T = qpos.shape[:2]
+    rep = lambda x: jnp.repeat(x, T, axis=0)
+    imgs = _cast_frames(group, stacked, rays, rep(obj), qpos.reshape(B * T, -1),
+                        jax.tree_util.tree_map(rep, cam), chunk, depth_observation)
+    return imgs.reshape(B, T, *imgs.shape[1:])
 
 
 @jax.jit
@@ -418,7 +474,8 @@ def observations(group: SimGroup, obj, result: PushResult, cams: cam_mod.Camera,
     ``method``: ``"auto"``, ``"cpu"`` or ``"mjx"`` (module docstring).
     """
     if _use_mjx(group, obj, method):
-        imgs = _observations(group, group.stacked, obj, result.qpos[:, 1:], cams)
+        imgs = _observations(group, group.stacked, group.rays, obj, result.qpos[:, 1:], cams,
+                             chunk=ray_chunk())
     else:
         obj_np, q = np.asarray(obj), np.asarray(result.qpos[:, 1:])
         Z = np.stack([depth_images_cpu(group, int(obj_np[b]), q[b], _unstack(cams, b))
@@ -433,21 +490,20 @@ def observations(group: SimGroup, obj, result: PushResult, cams: cam_mod.Camera,
     return imgs
 
 
-@functools.partial(jax.jit, static_argnames=("group",))
-def _views(group, stacked, obj, qpos, cams):
-    leaves = tuple(x[obj] for x in stacked)
-
-    def one(lv, q, cs):  # cs: Camera batched over the 3 views
-        return jax.vmap(lambda c: depth_image(group, lv, q, c))(cs)
-
-    return jax.vmap(one)(leaves, qpos, cams)
+@functools.partial(jax.jit, static_argnames=("group", "chunk"))
+def _views(group, stacked, rays, obj, qpos, cams, chunk=RAY_CHUNK_DEFAULT):
+    B, V = cams.K.shape[:2]
+    rep = lambda x: jnp.repeat(x, V, axis=0)
+    flat = jax.tree_util.tree_map(lambda x: x.reshape(B * V, *x.shape[2:]), cams)
+    Z = _cast_frames(group, stacked, rays, rep(obj), rep(qpos), flat, chunk, lambda c, z: z)
+    return Z.reshape(B, V, *Z.shape[1:])
 
 
 def initial_views(group: SimGroup, obj, qpos0, cams: cam_mod.Camera, *, method: str = "auto"):
     """Depth images ``[B, V, H, W]`` (m, 0 off the object) of the initial views; ``qpos0
     [B, 7]`` (e.g. ``PushResult.qpos[:, 0]``), ``cams`` batched ``[B, V]``."""
     if _use_mjx(group, obj, method):
-        return _views(group, group.stacked, obj, qpos0, cams)
+        return _views(group, group.stacked, group.rays, obj, qpos0, cams, chunk=ray_chunk())
     obj_np, q = np.asarray(obj), np.asarray(qpos0)
     V = cams.K.shape[1]
     return np.stack([

@@ -115,6 +115,12 @@ RAY_GROUPS = (1, 1, 1, 0, 0, 0)  # what the cameras see: shape, table, pusher (n
 N_WALLS = 24  # wall boxes of the "mjx" contact geometry (hexagon 6 x 4, octagon 8 x 3, ...)
 WALL_THICKNESS = 0.004  # m, depth of a wall box (its inner face is never touched)
 PARK_Z = 5.0  # m above the object: where unused contact geoms of the "mjx" variant wait
+# The ray mesh of the "mjx" variant (geom "r_mesh", cast by mjx.ray, never in contact): every
+# object's mesh is padded to RAY_VERTS vertices and RAY_FACES triangles so that one program casts
+# all of them. A cylinder is a RAY_SIDES-gon prism inscribed in it: radial error r (1 - cos(pi /
+# RAY_SIDES)), 0.02 mm at r = 7 cm; the largest set mesh (a 12 x 24 superquadric) has 480 faces.
+RAY_SIDES = 128
+RAY_VERTS, RAY_FACES = 2 * RAY_SIDES + 2, 4 * RAY_SIDES  # 258, 512
 
 
 def support_points(spec: ObjectSpec, n: int = N_SUPPORT) -> np.ndarray:
@@ -203,6 +209,59 @@ def wall_segments(spec: ObjectSpec, n: int = N_WALLS) -> np.ndarray:
     return np.asarray(segs)
 
 
+def prism_mesh(ring: np.ndarray, half_height: float) -> tuple[np.ndarray, np.ndarray]:
+    """Closed triangle mesh of the prism over the convex polygon ``ring [n, 2]`` (counter-
+    clockwise, m), ``|z| <= half_height``: vertices ``[2 n + 2, 3]`` (the rings, then the two cap
+    centres), faces ``[4 n, 3]``."""
+    n = len(ring)
+    v = np.concatenate([np.c_[ring, np.full(n, -half_height)], np.c_[ring, np.full(n, half_height)],
+                        [[0.0, 0.0, -half_height], [0.0, 0.0, half_height]]])
+    i = np.arange(n)
+    j = (i + 1) % n
+    f = np.concatenate([np.c_[i, j, n + j], np.c_[i, n + j, n + i],
+                        np.c_[np.full(n, 2 * n), j, i], np.c_[np.full(n, 2 * n + 1), n + i, n + j]])
+    return v, f.astype(np.int32)
+
+
+def _ray_placeholder() -> tuple[np.ndarray, np.ndarray]:
+    """The ``"mjx"`` variant's compiled ray mesh before an object's own is put in: a 1 cm
+    RAY_SIDES-gon prism (RAY_VERTS vertices, RAY_FACES faces)."""
+    a = 2 * np.pi * np.arange(RAY_SIDES) / RAY_SIDES
+    return prism_mesh(0.01 * np.c_[np.cos(a), np.sin(a)], 0.01)
+
+
+def ray_mesh(spec: ObjectSpec) -> tuple[np.ndarray, np.ndarray] | None:
+    """The triangles that :func:`mujoco.mjx.ray` casts for ``spec``, in the object's body frame:
+    ``(vertices [RAY_VERTS, 3] float32 m, faces [RAY_FACES, 3] int32)``, padded with copies of
+    the first vertex and face (a repeated triangle gives the same hit). A cylinder is the
+    inscribed RAY_SIDES-gon prism; a mesh is MuJoCo's own compiled mesh of the ``"mujoco"``
+    variant (the triangles the host caster casts), moved into the body frame. ``None`` for boxes
+    and ellipsoids (mjx.ray casts the primitives) and for meshes over the budget."""
+    import mujoco
+
+    if spec.geom in ("box", "ellipsoid"):
+        return None
+    if spec.geom == "cylinder":
+        r, h = spec.size
+        a = 2 * np.pi * np.arange(RAY_SIDES) / RAY_SIDES
+        v, f = prism_mesh(r * np.c_[np.cos(a), np.sin(a)], h)
+    else:
+        m = build_model(spec)
+        g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "shape")
+        k = m.geom_dataid[g]
+        va, nv = m.mesh_vertadr[k], m.mesh_vertnum[k]
+        fa, nf = m.mesh_faceadr[k], m.mesh_facenum[k]
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, m.geom_quat[g])
+        v = m.mesh_vert[va:va + nv] @ R.reshape(3, 3).T + m.geom_pos[g]
+        f = m.mesh_face[fa:fa + nf]
+        if nv > RAY_VERTS or nf > RAY_FACES:
+            return None
+    v = np.concatenate([v, np.repeat(v[:1], RAY_VERTS - len(v), 0)])
+    f = np.concatenate([f, np.repeat(f[:1], RAY_FACES - len(f), 0)])
+    return v.astype(np.float32), f.astype(np.int32)
+
+
 def _yaw_quat(a: float) -> np.ndarray:
     return np.array([np.cos(a / 2), 0.0, 0.0, np.sin(a / 2)])
 
@@ -240,6 +299,11 @@ def _mjx_shape_geoms(spec: ObjectSpec, common: str) -> str:
         out.append(f'<geom name="wall{i}" type="box" size="{half:.9g} {WALL_THICKNESS / 2:.9g} '
                    f'{h:.9g}" pos="{_f([c[0], c[1], z])}" '
                    f'quat="{_f(_yaw_quat(np.arctan2(e[1], e[0])))}" {hid}/>')
+    # the ray mesh (module constants): the placeholder here, the object's own triangles put in
+    # by vtcm_jax.sim.rollout.make_group; at the body for cylinders and meshes, else parked
+    at = "0 0 0" if spec.geom not in ("box", "ellipsoid") else park
+    out.append(f'<geom name="r_mesh" type="mesh" mesh="ray" pos="{at}" group="{GROUP_SHAPE}" '
+               f'contype="0" conaffinity="0" rgba="0.8 0.3 0.2 1"/>')
     return "\n      ".join(out)
 
 
@@ -275,6 +339,8 @@ def scene_xml(spec: ObjectSpec, *, mu_r: float = MU_R, timestep: float = TIMESTE
               f'friction="{spec.friction:.6g} 0.005 0.0001" rgba="0.8 0.3 0.2 1"')
     if variant == "mjx":
         shape = _mjx_shape_geoms(spec, common)
+        v, f = _ray_placeholder()
+        asset += f'<mesh name="ray" vertex="{_f(v)}" face="{" ".join(map(str, f.ravel()))}"/>'
     elif spec.geom == "mesh":
         asset += f'<mesh name="shape" vertex="{_f(spec.vertices)}"/>'
         shape = f'<geom name="shape" type="mesh" mesh="shape" {common}/>'
