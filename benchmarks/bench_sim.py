@@ -59,8 +59,9 @@ def main(argv=None):
         if not a.no_images:
             res = phys(group.stacked, group.height, pb)
             cams = rollout.stack_cameras([camera.observation_camera()] * B)
-            img = lambda stacked, rays, obj, q, cams: rollout._observations(
-                group, stacked, rays, obj, q, cams, chunk=rollout.ray_chunk())
+            chunk = rollout.ray_chunk(camera.observation_camera())
+            img = lambda stacked, rays, obj, q, cams, chunk=chunk: rollout._observations(
+                group, stacked, rays, obj, q, cams, chunk=chunk)
             ci, ri = bench.time_jax(img, group.stacked, group.rays, pb.obj, res.qpos[:, 1:],
                                     cams, repeats=a.repeats)
             row.update(images_compile_s=ci, images_run_s=ri,

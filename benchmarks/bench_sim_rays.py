@@ -49,7 +49,7 @@ def main(argv=None):
         cams = rollout.stack_cameras([camera.observation_camera()] * B)
         qj, oj = jnp.asarray(q, jnp.float32), jnp.asarray(obj, jnp.int32)
         img = lambda stacked, rays, o, qq, c: rollout._observations(
-            group, stacked, rays, o, qq, c, chunk=rollout.ray_chunk())
+            group, stacked, rays, o, qq, c, chunk=rollout.ray_chunk(camera.observation_camera()))
         c_s, r_s = bench.time_jax(img, group.stacked, group.rays, oj, qj, cams, repeats=3)
         ref = np.asarray(img(group.stacked, group.rays, oj, qj, cams))
         res = rollout.PushResult(None, None, None, jnp.concatenate([qj[:, :1], qj], 1))

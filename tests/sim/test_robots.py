@@ -118,8 +118,8 @@ def test_cli_writes_valid_logs(tmp_path, monkeypatch):
     spec = tmp_path / "spec.json"
     spec.write_text(json.dumps(HEAVY))
     out = tmp_path / "logs"
-    assert main(["simulate", "--robot", "ur5e-panda", "--objects", str(spec), "--out", str(out),
-                 "--pushes", "1", "--duration", "1"]) == 0
+    assert main(["simulate", "--robot", "ur5e-panda", "--engine", "mujoco", "--objects",
+                 str(spec), "--out", str(out), "--pushes", "1", "--duration", "1"]) == 0
     inter = read_interaction(str(out / "heavy-0.h5"))
     assert inter.steps == 10 and inter.images.shape == (10, 64, 64)
     assert (inter.images > 0).mean() > 0.05  # the object is in view

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import sys
 
@@ -11,9 +12,10 @@ from tqdm import tqdm
 from vtcm_jax.cli.common import add_command
 from vtcm_jax.errors import InputError, check_seed
 from vtcm_jax.io.files import check_output_dir
-from vtcm_jax.io.logs import write_interaction
+from vtcm_jax.io.logs import read_interaction, write_interaction
 from vtcm_jax.sim import robots, sensors
 from vtcm_jax.sim.dataset import run_pushes, sample_pushes
+from vtcm_jax.sim.rollout import spec_key
 from vtcm_jax.sim.sets import load_objects
 
 _HELP = """\
@@ -43,10 +45,17 @@ and images every 0.1 s. Objects of one type share a compiled program; the first 
 type compiles (minutes on a CPU).
 
 --robot ur5e-panda: the same pushes by a UR5e with a Robotiq 2F-85 gripper (Cartesian
-controller, finger pad contact force) and a Panda holding the observation camera, in CPU MuJoCo,
-one push at a time (under a second per 5 s push on a CPU, nothing to compile;
-vtcm_jax.sim.robots).
-Needs the robot models of robosuite: pip install 'vtcm-jax[robots]'.
+controller, finger pad contact force) and a Panda holding the observation camera. --engine mjx
+(default): one batched MJX program, controller and images on the device
+(vtcm_jax.sim.robot_mjx; the first batch compiles, minutes on a CPU); --engine mujoco: CPU
+MuJoCo, one push at a time (nothing to compile, vtcm_jax.sim.robots). Needs the robot models of
+robosuite: pip install 'vtcm-jax[robots]'.
+
+Logs are written one by one as they are made (atomically: an interrupted run leaves no partial
+file). Run the same command again to resume: logs already in DIR that were made with the same
+settings (objects, seed, pushes, duration, batch, engine, robot, sensors, noise) are kept and
+skipped; a log in DIR made with other settings stops the run (exit 2) before anything is
+simulated.
 """
 
 
@@ -77,7 +86,10 @@ def register(subparsers) -> None:
                         "ablation; the default, and for now the only choice, with --robot)")
     p.add_argument("--robot", choices=("none", "ur5e-panda"), default="none",
                    help="none: the MJX finger-pad scene (default); ur5e-panda: robot arms "
-                        "from robosuite's models, CPU MuJoCo")
+                        "from robosuite's models")
+    p.add_argument("--engine", choices=("mjx", "mujoco"), default="mjx",
+                   help="mjx: batched MJX programs (default); mujoco: CPU MuJoCo, one push at "
+                        "a time (--robot ur5e-panda only)")
     p.set_defaults(func=run)
 
 
@@ -96,6 +108,10 @@ def run(args) -> int:
     check_output_dir(args.out, "--out")
 
     robot = getattr(args, "robot", "none")
+    engine = getattr(args, "engine", "mjx")
+    if engine == "mujoco" and robot == "none":
+        raise InputError("--engine mujoco: the finger-pad scene runs in MJX only; use it with "
+                         "--robot ur5e-panda")
     if robot == "ur5e-panda":
         robots.asset_dir()  # InputError with the install hint when the models are absent
 
@@ -105,28 +121,54 @@ def run(args) -> int:
         raise InputError("--perception realistic: not available with --robot ur5e-panda yet "
                          "(its views hold the arms); pass --perception oracle")
     specs = load_objects(args.objects)
-
-
-    # recorded in every log (schema 2): which simulator and pusher made it
-    origin = dict(simulator="mujoco", robot="ur5e-panda") if robot == "ur5e-panda" else dict(
-        simulator="mjx", robot="none")
-    # the robot's run_pushes takes the same arguments (batch is ignored)
-    run = robots.run_pushes if robot == "ur5e-panda" else run_pushes
-
     pushes = sample_pushes(specs, args.pushes, seed=args.seed)
-    sensor = sensors.ft300() if getattr(args, "force_sensor", "ft300") == "ft300" else None
-    extra = dict(force_sensor=sensor, perception=perception)
+    batch = min(args.batch, len(pushes))
+    force_sensor = getattr(args, "force_sensor", "ft300")
+    settings = json.dumps(dict(
+        objects=[list(map(str, spec_key(s))) for s in specs], seed=args.seed,
+        pushes=args.pushes, duration=args.duration, batch=batch, engine=engine, robot=robot,
+        force_sensor=force_sensor, force_noise=args.force_noise, depth_noise=args.depth_noise,
+        perception=perception), sort_keys=True)
+    path = lambda p: os.path.join(args.out, f"{specs[p.obj].name}-{p.k}.h5")
+    done = _logged(pushes, path, settings)
+    if robot == "ur5e-panda" and engine == "mujoco":
+        run = robots.run_pushes  # one push at a time (batch is ignored)
+        pushes_run = [p for p in pushes if (p.obj, p.k) not in done]
+        extra = {}
+    else:
+        run, pushes_run, extra = run_pushes, pushes, dict(robot=robot, skip=done)
+    sensor = sensors.ft300() if force_sensor == "ft300" else None
     os.makedirs(args.out, exist_ok=True)
     n = 0
-    with tqdm(total=len(pushes), unit="push", desc="simulate", file=sys.stderr) as bar:
-        for p, inter in run(specs, pushes, duration=args.duration,
-                                   batch=min(args.batch, len(pushes)),
-                                   key=jax.random.key(args.seed), sigma_force=args.force_noise,
-                                   sigma_depth=args.depth_noise, status=bar.set_postfix_str,
-                                   **extra):
-            write_interaction(os.path.join(args.out, f"{inter.name}-{p.k}.h5"),
-                              inter._replace(**origin))
+    with tqdm(total=len(pushes), initial=len(done), unit="push", desc="simulate",
+              file=sys.stderr) as bar:
+        for p, inter in run(specs, pushes_run, duration=args.duration, batch=batch,
+                            key=jax.random.key(args.seed), sigma_force=args.force_noise,
+                            sigma_depth=args.depth_noise, status=bar.set_postfix_str,
+                            force_sensor=sensor, perception=perception, **extra):
+            write_interaction(path(p), inter._replace(settings=settings))
             n += 1
             bar.update()
-    print(f"wrote {n} interactions to {args.out}")
+    kept = f" (kept {len(done)} logged before)" if done else ""
+    print(f"wrote {n} interactions to {args.out}{kept}")
     return 0
+
+
+def _logged(pushes, path, settings: str) -> set:
+    """``(obj, k)`` of the pushes whose log in the output folder is complete and made with
+    ``settings``; raises InputError (before any work) for a log made with other settings or an
+    unreadable one (the user decides what happens to it: nothing is overwritten)."""
+    done = set()
+    for p in pushes:
+        f = path(p)
+        if not os.path.exists(f):
+            continue
+        try:
+            theirs = read_interaction(f).settings
+        except InputError as e:
+            raise InputError(f"{e}; move it away to simulate again") from None
+        if theirs != settings:
+            raise InputError(f"{f} was made with other settings (or by another program); "
+                             f"use another --out, or move it away to simulate again")
+        done.add((p.obj, p.k))
+    return done

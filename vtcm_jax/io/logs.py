@@ -1,4 +1,4 @@
-"""Logged interactions: one HDF5 file per push (h5py), schema version 4 (versions 1-3 still read).
+"""Logged interactions: one HDF5 file per push (h5py), schema version 5 (versions 1-4 still read).
 
 The schema is one table, :data:`FIELDS` (and :data:`CAMERA_FIELDS`, repeated for each camera of
 :data:`CAMERA_NAMES`): every field's HDF5 location, shape, dtype, unit, whether NaN is allowed,
@@ -25,7 +25,9 @@ the sensor offset the filter subtracts from ``forces`` (the tare,
 :func:`vtcm_jax.filter.make_observations`); older files read as ``oracle`` with no window
 (``forces`` used as they are). Version 4 adds ``robot_joints``, the robots' joint path, from
 which the pixels the arm covers in the push images are masked
-(:func:`vtcm_jax.sim.robots.arm_masks`); older files read with none.
+(:func:`vtcm_jax.sim.robots.arm_masks`); older files read with none. Version 5 adds
+``settings``, the ``vtcm simulate`` settings that made the file (JSON), which a resumed run
+compares with its own; older files read with none.
 
 :func:`write_interaction` writes atomically (:func:`vtcm_jax.io.files.atomic_write`), so an
 interrupted write leaves no file. :func:`read_interaction` checks every field and raises
@@ -46,8 +48,8 @@ from vtcm_jax.errors import InputError
 from vtcm_jax.geometry.camera import make_camera
 from vtcm_jax.io.files import atomic_write
 
-SCHEMA_VERSION = 4
-READABLE_VERSIONS = (1, 2, 3, 4)
+SCHEMA_VERSION = 5
+READABLE_VERSIONS = (1, 2, 3, 4, 5)
 PERCEPTION = ("oracle", "realistic")  # what view_depth holds (version 3)
 CAMERA_NAMES = ("view0", "view1", "view2", "observation")
 DEFAULT_PUSHER_RADIUS = 0.005  # m, the simulated finger pad (vtcm_jax.sim.scene.PUSHER_RADIUS)
@@ -97,6 +99,9 @@ FIELDS = (
     F("robot", "/.robot", None, "str", "", "the pusher: none (the finger pad scene) or the "
       "UR5e + Panda robots (version 2)", "choice", required=False, default="none",
       choices=ROBOTS),
+    F("settings", "/.settings", None, "str", "", "the vtcm simulate settings that made the "
+      "file, JSON (a resumed run skips files with its own settings; version 5)",
+      required=False, default=""),
     F("name", "/object.name", None, "str", "", "object name"),
     F("mass", "/object.mass", None, "f8", "kg", "ground-truth mass (NaN: unknown)", ">0",
       nan=True),
@@ -239,6 +244,7 @@ class Interaction(NamedTuple):
     approach_forces: np.ndarray = np.zeros((0, 2), np.float32)  # [A, 2] zero-load readings, N
     finger_length: float = 0.0  # m, the finger seen above the pad (0: the pad alone)
     robot_joints: np.ndarray = np.zeros((0, 0), np.float32)  # [T+1, J] rad; 0 x 0: no robot
+    settings: str = ""  # JSON of the vtcm simulate settings that made the file ("": unknown)
 
     @property
     def steps(self) -> int:

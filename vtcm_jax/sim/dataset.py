@@ -68,8 +68,17 @@ PERCEPTION = ("realistic", "oracle")
 def run_pushes(specs, pushes: list[Push], *, key, duration=5.0, dt=rollout.DT, speed=0.025,
                batch: int = 32, images: bool = True, sigma_force=0.0,
                sigma_depth=0.0, n_points=2000, progress=None, status=None,
-               perception: str = "oracle", force_sensor: sensors.ForceSensorParams | None = None):
+               perception: str = "oracle", force_sensor: sensors.ForceSensorParams | None = None,
+               robot: str = "none", arm_in_view: bool = True, skip=frozenset()):
     """Run ``pushes`` and yield ``(push, Interaction)`` one by one.
+
+    ``robot``: ``"none"`` (the MJX finger-pad scene) or ``"ur5e-panda"``: the MJX robot push
+    (:mod:`vtcm_jax.sim.robot_mjx`), images from each push's Panda camera, seeing the arm's
+    links near the camera unless ``arm_in_view`` is False; oracle views only.
+    ``skip``: ``(obj, k)`` of pushes already logged (a resumed run): a batch of only such pushes
+    is not run, and they are not yielded from a batch that runs. Batch ``b`` always holds the
+    same pushes and its noise comes from ``fold_in(key, b)``, so a resumed run logs what an
+    uninterrupted one would.
 
     ``perception``: ``"realistic"``: the initial views are the whole scene (table, object, the
     pad parked where its approach starts, :func:`vtcm_jax.sim.views.park_pusher`) ray-cast and
@@ -95,8 +104,17 @@ def run_pushes(specs, pushes: list[Push], *, key, duration=5.0, dt=rollout.DT, s
     if perception not in PERCEPTION:
         raise ValueError(f"unknown perception {perception!r}")
 
+    if robot not in ("none", "ur5e-panda"):
+        raise ValueError(f"unknown robot {robot!r}")
+    if robot != "none" and perception != "oracle":
+        raise ValueError("the robot scene has oracle views only")
     say("building the MJX scenes")
-    groups = rollout.group_objects(specs)
+    if robot == "none":
+        groups = rollout.group_objects(specs)
+    else:
+        from vtcm_jax.sim import robot_mjx, robots
+
+        groups = [(list(range(len(specs))), robot_mjx.group_for(specs))]
     n_batches = sum(-(-sum(p.obj in members for p in pushes) // batch)
                     for members in (set(idx) for idx, _ in groups))
     done = 0
@@ -106,6 +124,11 @@ def run_pushes(specs, pushes: list[Push], *, key, duration=5.0, dt=rollout.DT, s
         for b0 in range(0, len(mine), batch):
             chunk = mine[b0:b0 + batch]
             n = len(chunk)
+            done += 1
+            if all((p.obj, p.k) in skip for p in chunk):
+                if progress is not None:
+                    progress(n)
+                continue
             fill = lambda xs: pad_leading(np.asarray(xs), batch)  # fixed batch shapes
             pb = rollout.PushBatch(
                 obj=jnp.asarray(fill([local[p.obj] for p in chunk]), jnp.int32),
@@ -113,11 +136,13 @@ def run_pushes(specs, pushes: list[Push], *, key, duration=5.0, dt=rollout.DT, s
                 contact=jnp.asarray(fill([p.contact for p in chunk]), jnp.float32),
                 direction=jnp.asarray(fill([p.direction for p in chunk]), jnp.float32),
                 speed=jnp.full((batch,), speed, jnp.float32))
-            done += 1
             tag = f"batch {done}/{n_batches}"
             say(f"{tag}: MJX pushes" + (" (compiling, minutes on a CPU)" if done == 1 else ""))
-            res = rollout.push_batch(group, pb, duration=duration, dt=dt)
-            key, k_f, k_i, k_v = jax.random.split(key, 4)
+            if robot == "none":
+                res = rollout.push_batch(group, pb, duration=duration, dt=dt)
+            else:
+                res = robot_mjx.push_batch(group, pb, duration=duration, dt=dt)
+            k_f, k_i, k_v = jax.random.split(jax.random.fold_in(key, done - 1), 3)
             forces = res.forces
             approach = np.zeros((batch, 0, 2), np.float32)
             if force_sensor is not None:
@@ -125,8 +150,12 @@ def run_pushes(specs, pushes: list[Push], *, key, duration=5.0, dt=rollout.DT, s
                                                          extra_std=sigma_force)
             elif sigma_force > 0:
                 forces = forces + sigma_force * jax.random.normal(k_f, forces.shape)
-            obs_cams = [cam_mod.observation_camera(tuple(np.asarray(p.pose0[:2])))
-                        for p in chunk]
+            if robot == "none":
+                obs_cams = [cam_mod.observation_camera(tuple(np.asarray(p.pose0[:2])))
+                            for p in chunk]
+            else:  # the Panda-held camera where the inverse kinematics put it
+                obs_cams = [robots.camera_from_site(res.cam_pos[j], res.cam_R[j])
+                            for j in range(n)]
             view_cams = [cam_mod.initial_view_cameras(tuple(np.asarray(p.pose0[:2])))
                          for p in chunk]
             T = res.forces.shape[1]
@@ -134,7 +163,8 @@ def run_pushes(specs, pushes: list[Push], *, key, duration=5.0, dt=rollout.DT, s
                 say(f"{tag}: images and views")
                 oc = rollout.stack_cameras(_pad_list(obs_cams, batch))
                 imgs = rollout.observations(group, pb.obj, res, oc, key=k_i,
-                                            sigma_depth=sigma_depth)
+                                            sigma_depth=sigma_depth,
+                                            arm=robot != "none" and arm_in_view)
                 vc = rollout.stack_cameras([rollout.stack_cameras(v)
                                             for v in _pad_list(view_cams, batch)])
                 if perception == "oracle":
@@ -144,6 +174,8 @@ def run_pushes(specs, pushes: list[Push], *, key, duration=5.0, dt=rollout.DT, s
             forces, approach = np.asarray(forces), np.asarray(approach)
             say(f"{tag}: clouds and logs")
             for j, p in enumerate(chunk):
+                if (p.obj, p.k) in skip:
+                    continue
                 spec = specs[p.obj]
                 oc_j = obs_cams[j]
                 if images and perception == "realistic":
@@ -173,7 +205,10 @@ def run_pushes(specs, pushes: list[Push], *, key, duration=5.0, dt=rollout.DT, s
                     time=((np.arange(T) + 1) * dt).astype(np.float32),
                     pusher=res_np.pusher[j], pusher_radius=scene.PUSHER_RADIUS,
                     perception=perception if images else "oracle",
-                    approach_forces=approach[j])
+                    approach_forces=approach[j], simulator="mjx", robot=robot,
+                    robot_joints=(np.zeros((0, 0), np.float32) if robot == "none" else
+                                  res_np.qpos[j][:, np.concatenate([group.robot.ur_q,
+                                                                    group.robot.pa_q])]))
                 yield p, inter
             if progress is not None:
                 progress(n)

@@ -202,12 +202,13 @@ def _gripper_spec(root: str, *, visual: bool):
     return s
 
 
-def scene_spec(obj: ObjectSpec, *, mu_r: float = scene.MU_R, visual: bool = False):
-    """The robot scene's ``mujoco.MjSpec`` for ``obj`` (module docstring)."""
-
-
+def scene_spec(obj: ObjectSpec, *, mu_r: float = scene.MU_R, visual: bool = False,
+               variant: str = "mujoco"):
+    """The robot scene's ``mujoco.MjSpec`` for ``obj`` (module docstring); ``variant`` of the
+    object's scene (:func:`vtcm_jax.sim.scene.scene_xml`): ``"mujoco"`` (true shape, support
+    spheres; CPU MuJoCo) or ``"mjx"`` (the shared contact geometry and torsion support)."""
     root = asset_dir()
-    s = mujoco.MjSpec.from_string(scene.scene_xml(obj, mu_r=mu_r))
+    s = mujoco.MjSpec.from_string(scene.scene_xml(obj, mu_r=mu_r, variant=variant))
     for a in list(s.actuators):  # the free pusher's servos, then the pusher
         s.delete(a)
     s.delete(s.body("pusher"))
@@ -244,43 +245,58 @@ def scene_spec(obj: ObjectSpec, *, mu_r: float = scene.MU_R, visual: bool = Fals
     return s
 
 
-class RobotScene:
-    """A compiled robot scene for one object, with the ids the controller needs."""
+class RobotIds:
+    """Indices of a compiled robot scene ``m`` that the controllers need (either variant)."""
 
-    def __init__(self, obj: ObjectSpec, *, mu_r: float = scene.MU_R, visual: bool = False):
-
-        self.obj = obj
-        self.mu_r = mu_r
-        self.model = m = scene_spec(obj, mu_r=mu_r, visual=visual).compile()
-        self.data = mujoco.MjData(m)
-        self.height = scene.bottom_height(obj)
+    def __init__(self, m):
         jid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)
         gid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)
         sid = lambda n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, n)
         self.obj_q = np.array([m.jnt_qposadr[jid(n)] for n in ("x", "y", "z", "yaw")])
         self.obj_v = np.array([m.jnt_dofadr[jid(n)] for n in ("x", "y", "z", "yaw")])
         self.spin = jid("ur5e/spin")
-        self.pad_geom, self.shape_geom = gid("ur5e/pad"), gid("shape")
+        self.pad_geom = gid("ur5e/pad")
         self.tip, self.cam_site = sid("ur5e/tip"), sid("panda/camera")
+        self.tip_body = int(m.site_bodyid[self.tip])
 
         def arm(prefix, n):
             js = [j for j in range(m.njnt)
                   if m.joint(j).name.startswith(prefix) and j != self.spin]
             assert len(js) == n, (prefix, len(js))
             acts = [next(a for a in range(m.nu) if m.actuator_trnid[a, 0] == j) for j in js]
+            lo, hi = m.jnt_range[js, 0].copy(), m.jnt_range[js, 1].copy()
+            free = ~m.jnt_limited[js].astype(bool)
             return (np.array([m.jnt_qposadr[j] for j in js]),
-                    np.array([m.jnt_dofadr[j] for j in js]), np.array(acts))
+                    np.array([m.jnt_dofadr[j] for j in js]), np.array(acts),
+                    np.where(free, -np.inf, lo), np.where(free, np.inf, hi))
 
-        self.ur_q, self.ur_v, self.ur_act = arm("ur5e/", 6)
-        self.pa_q, self.pa_v, self.pa_act = arm("panda/", 7)
+        self.ur_q, self.ur_v, self.ur_act, self.ur_lo, self.ur_hi = arm("ur5e/", 6)
+        self.pa_q, self.pa_v, self.pa_act, self.pa_lo, self.pa_hi = arm("panda/", 7)
         # feed-forward kv / kp of each servo (biasprm = (0, -kp, -kv))
         self.lead = m.actuator_biasprm[:, 2] / m.actuator_biasprm[:, 1]
         # the tool orientation held during pushes: the UR5e's tool-down home pose
+        d = mujoco.MjData(m)
+        d.qpos[self.ur_q] = UR5E_HOME
+        d.qpos[self.pa_q] = PANDA_HOME
+        mujoco.mj_kinematics(m, d)
+        self.tool_R = _nearest_down(d.site_xmat[self.tip].reshape(3, 3).copy())
+
+
+class RobotScene(RobotIds):
+    """A compiled robot scene for one object (CPU MuJoCo), with the ids the controller needs."""
+
+    def __init__(self, obj: ObjectSpec, *, mu_r: float = scene.MU_R, visual: bool = False):
+
+        self.obj = obj
+        self.mu_r = mu_r
+        self.model = m = scene_spec(obj, mu_r=mu_r, visual=visual).compile()
+        super().__init__(m)
+        self.data = mujoco.MjData(m)
+        self.height = scene.bottom_height(obj)
+        self.shape_geom = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "shape")
         self.data.qpos[self.ur_q] = UR5E_HOME
         self.data.qpos[self.pa_q] = PANDA_HOME
         mujoco.mj_kinematics(m, self.data)
-        self.tool_R = self.data.site_xmat[self.tip].reshape(3, 3).copy()
-        self.tool_R = _nearest_down(self.tool_R)
 
 
 def _nearest_down(R):
@@ -458,11 +474,17 @@ def push(rs: RobotScene, pose0, contact, direction, *, speed: float = 0.025,
 def site_camera(rs: RobotScene, d):
     """The :class:`vtcm_jax.geometry.camera.Camera` at the Panda's camera site in ``d`` (after
     kinematics), with the observation camera's intrinsics and depth range."""
+    return camera_from_site(d.site_xpos[rs.cam_site], d.site_xmat[rs.cam_site].reshape(3, 3))
 
+
+def camera_from_site(pos, R_site):
+    """The observation Camera (its intrinsics and depth range) at a camera site's world
+    position ``pos [3]`` and rotation ``R_site [3, 3]`` (MuJoCo camera: x right, y up, looks
+    -z)."""
     obs = cam_mod.observation_camera()
-    R_site = d.site_xmat[rs.cam_site].reshape(3, 3)
+    R_site = np.asarray(R_site, np.float64)
     R_cw = np.stack([R_site[:, 0], -R_site[:, 1], -R_site[:, 2]])
-    t_cw = -R_cw @ d.site_xpos[rs.cam_site]
+    t_cw = -R_cw @ np.asarray(pos, np.float64)
     return cam_mod.make_camera(obs.K, R_cw, t_cw, height=obs.height, width=obs.width,
                                z_near=obs.z_near, z_far=obs.z_far)
 

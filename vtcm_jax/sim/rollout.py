@@ -23,7 +23,7 @@ views give world points of the object (the first hits on its shape geom). Two ca
   after ``mj_kinematics`` at the simulated ``qpos``; geom groups shape / table / pusher, static
   geoms included. Works for every geom type, needs no compilation; a host loop over frames.
 * ``"mjx"``: :func:`mujoco.mjx.ray` on the device, one program for a whole batch (vmapped
-  over pixels, mapped over frames and pushes in chunks of ``RAY_CHUNK`` frames). It casts the
+  over pixels, mapped over frames and pushes in chunks, :func:`ray_chunk`). It casts the
   box and ellipsoid primitives and, for every other object, the ray mesh ``r_mesh`` of the
   ``"mjx"`` variant (MJX 3.17's ray has no cylinder): :func:`vtcm_jax.sim.scene.ray_mesh`, padded
   to one size, whose vertices and faces :func:`make_group` makes model data (stacked per object
@@ -54,8 +54,11 @@ from vtcm_jax.sim.objects import ObjectSpec
 DT = 0.1  # s, control / sensor period
 # frames per mjx.ray call: a frame's 4,096 rays x 512 triangles, a chunk's intermediates ~0.1 GB
 # a frame; more frames per call keep a GPU busy, fewer bound the memory of a CPU
-RAY_CHUNK = {"cpu": 8}
-RAY_CHUNK_DEFAULT = 64
+# frames per mjx.ray call: as many as keep one float32 intermediate [frames, rays, triangles]
+# under RAY_BUDGET elements (1 GiB on an accelerator, 128 MiB on a CPU), at most RAY_CHUNK_MAX
+RAY_BUDGET = {"cpu": 2**25}
+RAY_BUDGET_DEFAULT = 2**28
+RAY_CHUNK_MAX = 64
 
 
 class PushBatch(NamedTuple):
@@ -79,7 +82,8 @@ class PushResult(NamedTuple):
 class SimGroup:
     """Objects sharing one compiled MJX program. Build with :func:`make_group`."""
 
-    def __init__(self, specs, mjms, treedef, const_leaves, stacked, varying, rays, mjx_rays):
+    def __init__(self, specs, mjms, treedef, const_leaves, stacked, varying, rays, mjx_rays,
+                 render_build=None):
 
         self.specs = list(specs)
         self.mjm = mjms[0]
@@ -94,15 +98,21 @@ class SimGroup:
         gid = lambda m, n: mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, n)
         # geoms that mjx.ray may report as the object (the unused ones are parked out of view)
         self.ray_geoms = tuple(gid(self.mjm, n) for n in ("c_box", "c_ell", "r_mesh"))
+        k = self.mjm.geom_dataid[self.ray_geoms[2]]  # where the ray mesh sits in the mesh arrays
+        self.ray_adr = (int(self.mjm.mesh_vertadr[k]), int(self.mjm.mesh_faceadr[k]))
         self.spin_joint = mujoco.mj_name2id(self.mjm, mujoco.mjtObj.mjOBJ_JOINT, "spin")
         self.mjx_rays = np.array(mjx_rays, bool)
         self._render = [None] * len(specs)  # CPU MuJoCo ("mujoco" variant), built when needed
+        self._render_build = render_build or scene.build_model
+        # what the push images may also see (robot scenes: the arm's links near the camera):
+        # geom groups, bodies excluded, and the triangles the rays then test (chunk sizes)
+        self.arm_groups, self.arm_exclude, self.arm_triangles = scene.RAY_GROUPS, (), 0
 
     def render_model(self, i: int):
         """``(MjModel, MjData, shape geom id)`` of object ``i``'s true-shape scene (CPU rays)."""
         if self._render[i] is None:
 
-            m = scene.build_model(self.specs[i])
+            m = self._render_build(self.specs[i])
             self._render[i] = (m, mujoco.MjData(m),
                                mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "shape"))
         return self._render[i]
@@ -119,14 +129,19 @@ class SimGroup:
         return tuple(x[obj] for x in self.stacked)
 
 
-def make_group(specs: list[ObjectSpec]) -> SimGroup:
-    """Compile every object's scene and stack the model fields that differ (see module doc)."""
+def make_group(specs: list[ObjectSpec], build=None, render_build=None) -> SimGroup:
+    """Compile every object's scene and stack the model fields that differ (see module doc).
+    ``build(spec) -> MjModel`` compiles one object's ``"mjx"``-variant scene and
+    ``render_build(spec)`` its true-shape scene for the host caster (defaults: the free pusher,
+    :func:`vtcm_jax.sim.scene.build_model`; the robot scene:
+    :func:`vtcm_jax.sim.robots.make_group`)."""
     from mujoco import mjx
 
     keys = {s.group_key for s in specs}
     if len(keys) != 1:
         raise ValueError(f"objects of different types in one group: {sorted(keys)}")
-    mjms = [scene.build_model(s, variant="mjx") for s in specs]
+    build = build or (lambda s: scene.build_model(s, variant="mjx"))
+    mjms = [build(s) for s in specs]
     for m in mjms:
         # MuJoCo flags geoms at their body's origin as "same frame" (static metadata in MJX);
         # which contact geoms sit at the origin differs by object, so compute every frame
@@ -158,7 +173,8 @@ def make_group(specs: list[ObjectSpec]) -> SimGroup:
             raise ValueError(f"static model field {i} differs between objects of one group")
         varying.append(i)
         stacked.append(jnp.stack(vals))
-    return SimGroup(specs, mjms, treedef, const, tuple(stacked), tuple(varying), rays, mjx_rays)
+    return SimGroup(specs, mjms, treedef, const, tuple(stacked), tuple(varying), rays, mjx_rays,
+                    render_build)
 
 
 def _with_ray_mesh(mx, m, spec: ObjectSpec):
@@ -171,7 +187,11 @@ def _with_ray_mesh(mx, m, spec: ObjectSpec):
     mesh = scene.ray_mesh(spec)
     ok = spec.geom in ("box", "ellipsoid") or mesh is not None
     if mesh is None:
-        mesh, pos = (m.mesh_vert.astype(np.float32), m.mesh_face), (0.0, 0.0, scene.PARK_Z)
+        k = m.geom_dataid[g]
+        va, fa = m.mesh_vertadr[k], m.mesh_faceadr[k]
+        mesh = (m.mesh_vert[va:va + scene.RAY_VERTS].astype(np.float32),
+                m.mesh_face[fa:fa + scene.RAY_FACES])
+        pos = (0.0, 0.0, scene.PARK_Z)
     else:
         pos = (0.0, 0.0, 0.0)
     mx = mx.replace(geom_pos=mx.geom_pos.at[g].set(jnp.asarray(pos, mx.geom_pos.dtype)),
@@ -338,18 +358,25 @@ def _kinematics(group: SimGroup, leaves, qpos):
     return m, mjx.kinematics(m, d.replace(qpos=qpos))
 
 
-def depth_image(group: SimGroup, leaves, qpos, cam: cam_mod.Camera, ray_mesh):
+def depth_image(group: SimGroup, leaves, qpos, cam: cam_mod.Camera, ray_mesh, arm: bool = False):
     """Camera-frame depth ``Z [H, W]`` of the object by :func:`mujoco.mjx.ray` on the
     ``"mjx"`` model (its primitive or ``ray_mesh`` ``(vertices [NV, 3], faces [NF, 3])``, one
-    object's slice of ``group.rays``; m, 0 where the first hit is not the object)."""
+    object's slice of ``group.rays``; m, 0 where the first hit is not the object). ``arm``: the
+    rays also see ``group.arm_groups`` but for ``group.arm_exclude`` (a robot's links near the
+    camera, which hide the object)."""
     from mujoco import mjx
 
     m, d = _kinematics(group, leaves, qpos)
-    # traced mesh arrays in MJX's static fields: fine here, where no jit boundary flattens m
-    m = m.replace(mesh_vert=ray_mesh[0], mesh_face=ray_mesh[1])
+    # traced mesh arrays in MJX's static fields: fine here, where no jit boundary flattens m;
+    # the object's triangles replace the placeholder's (other meshes, a robot's, stay)
+    va, fa = group.ray_adr
+    m = m.replace(mesh_vert=jnp.asarray(m.mesh_vert).at[va:va + scene.RAY_VERTS].set(ray_mesh[0]),
+                  mesh_face=jnp.asarray(m.mesh_face).at[fa:fa + scene.RAY_FACES].set(ray_mesh[1]))
     rays = cam_mod.pixel_rays(cam).reshape(-1, 3)
     origin = cam.position
-    dist, gid = jax.vmap(lambda v: mjx.ray(m, d, origin, v, geomgroup=scene.RAY_GROUPS))(rays)
+    groups, exclude = (group.arm_groups, group.arm_exclude) if arm else (scene.RAY_GROUPS, ())
+    dist, gid = jax.vmap(lambda v: mjx.ray(m, d, origin, v, geomgroup=groups,
+                                           bodyexclude=exclude or -1))(rays)
     axis = cam.R_cw[2]  # optical axis in the world
     Z = dist * (rays @ axis)
     hit = jnp.isin(gid, jnp.asarray(group.ray_geoms)) & (dist > 0)
@@ -407,11 +434,12 @@ def ray_depth(m, d, shape_geom: int, qpos, cams, groups=None) -> np.ndarray:
     return np.where(geoms == shape_geom, depth, 0.0).astype(np.float32)
 
 
-def depth_images_cpu(group: SimGroup, i: int, qpos, cams: list) -> np.ndarray:
+def depth_images_cpu(group: SimGroup, i: int, qpos, cams: list, arm: bool = False) -> np.ndarray:
     """Depth images ``[F, H, W]`` (float32, m, 0 off the object) of object ``i`` by CPU MuJoCo:
-    frame f puts the true-shape scene at ``qpos[f] [7]`` (:func:`ray_depth`)."""
+    frame f puts the true-shape scene at ``qpos[f] [nq]`` (:func:`ray_depth`); ``arm``: the rays
+    also see ``group.arm_groups`` (the whole robot: the host caster needs no exclusions)."""
     m, d, shape = group.render_model(i)
-    return ray_depth(m, d, shape, qpos, cams)
+    return ray_depth(m, d, shape, qpos, cams, group.arm_groups if arm else None)
 
 
 def _use_mjx(group: SimGroup, obj, method: str) -> bool:
@@ -436,28 +464,31 @@ def depth_observation(cam: cam_mod.Camera, Z):
     return jnp.where(Z > 0, encode_depth(cam, Z), 0.0)
 
 
-def ray_chunk() -> int:
-    """Frames per mjx.ray call on the default backend (``RAY_CHUNK``)."""
-    return RAY_CHUNK.get(jax.default_backend(), RAY_CHUNK_DEFAULT)
+def ray_chunk(cam: cam_mod.Camera, triangles: int = scene.RAY_FACES) -> int:
+    """Frames per mjx.ray call on the default backend for images of ``cam``'s size whose rays
+    test ``triangles`` triangles (``RAY_BUDGET``)."""
+    budget = RAY_BUDGET.get(jax.default_backend(), RAY_BUDGET_DEFAULT)
+    return int(np.clip(budget // (cam.height * cam.width * max(triangles, 64)), 1,
+                       RAY_CHUNK_MAX))
 
 
-def _cast_frames(group, stacked, rays, obj, qpos, cams, chunk, fn):
-    """``fn(camera, Z)`` of every frame: ``obj [F]``, ``qpos [F, 7]``, ``cams`` batched [F];
+def _cast_frames(group, stacked, rays, obj, qpos, cams, chunk, fn, arm=False):
+    """``fn(camera, Z)`` of every frame: ``obj [F]``, ``qpos [F, nq]``, ``cams`` batched [F];
     mapped over frames in chunks of ``chunk`` (each chunk vmapped)."""
     def one(args):
         o, q, c = args
         take = lambda xs: tuple(x[o] for x in xs)
-        return fn(c, depth_image(group, take(stacked), q, c, take(rays)))
+        return fn(c, depth_image(group, take(stacked), q, c, take(rays), arm))
 
     return jax.lax.map(one, (obj, qpos, cams), batch_size=chunk)
 
 
-@functools.partial(jax.jit, static_argnames=("group", "chunk"))
-def _observations(group, stacked, rays, obj, qpos, cam, chunk=RAY_CHUNK_DEFAULT):
+@functools.partial(jax.jit, static_argnames=("group", "chunk", "arm"))
+def _observations(group, stacked, rays, obj, qpos, cam, chunk=RAY_CHUNK_MAX, arm=False):
     B, T = qpos.shape[:2]
     rep = lambda x: jnp.repeat(x, T, axis=0)
     imgs = _cast_frames(group, stacked, rays, rep(obj), qpos.reshape(B * T, -1),
-                        jax.tree_util.tree_map(rep, cam), chunk, depth_observation)
+                        jax.tree_util.tree_map(rep, cam), chunk, depth_observation, arm)
     return imgs.reshape(B, T, *imgs.shape[1:])
 
 
@@ -467,18 +498,20 @@ def _encode_batch(Z, cams):
 
 
 def observations(group: SimGroup, obj, result: PushResult, cams: cam_mod.Camera,
-                 *, key=None, sigma_depth: float = 0.0, method: str = "auto"):
+                 *, key=None, sigma_depth: float = 0.0, method: str = "auto", arm: bool = False):
     """Observation images ``[B, T, H, W]`` at steps 1..T (``cams`` batched over B).
 
     Optional depth noise (m, Gaussian on object pixels; needs ``key``) is added before encoding.
-    ``method``: ``"auto"``, ``"cpu"`` or ``"mjx"`` (module docstring).
+    ``method``: ``"auto"``, ``"cpu"`` or ``"mjx"`` (module docstring). ``arm``: the rays also
+    see the robot's links near the camera (robot groups, :func:`depth_image`).
     """
     if _use_mjx(group, obj, method):
+        chunk = ray_chunk(cams, scene.RAY_FACES + (group.arm_triangles if arm else 0))
         imgs = _observations(group, group.stacked, group.rays, obj, result.qpos[:, 1:], cams,
-                             chunk=ray_chunk())
+                             chunk=chunk, arm=arm)
     else:
         obj_np, q = np.asarray(obj), np.asarray(result.qpos[:, 1:])
-        Z = np.stack([depth_images_cpu(group, int(obj_np[b]), q[b], _unstack(cams, b))
+        Z = np.stack([depth_images_cpu(group, int(obj_np[b]), q[b], _unstack(cams, b), arm)
                       for b in range(len(obj_np))])  # a host loop over the batch
         imgs = _encode_batch(jnp.asarray(Z), cams)
     if sigma_depth > 0:
@@ -491,7 +524,7 @@ def observations(group: SimGroup, obj, result: PushResult, cams: cam_mod.Camera,
 
 
 @functools.partial(jax.jit, static_argnames=("group", "chunk"))
-def _views(group, stacked, rays, obj, qpos, cams, chunk=RAY_CHUNK_DEFAULT):
+def _views(group, stacked, rays, obj, qpos, cams, chunk=RAY_CHUNK_MAX):
     B, V = cams.K.shape[:2]
     rep = lambda x: jnp.repeat(x, V, axis=0)
     flat = jax.tree_util.tree_map(lambda x: x.reshape(B * V, *x.shape[2:]), cams)
@@ -503,7 +536,8 @@ def initial_views(group: SimGroup, obj, qpos0, cams: cam_mod.Camera, *, method: 
     """Depth images ``[B, V, H, W]`` (m, 0 off the object) of the initial views; ``qpos0
     [B, 7]`` (e.g. ``PushResult.qpos[:, 0]``), ``cams`` batched ``[B, V]``."""
     if _use_mjx(group, obj, method):
-        return _views(group, group.stacked, group.rays, obj, qpos0, cams, chunk=ray_chunk())
+        return _views(group, group.stacked, group.rays, obj, qpos0, cams,
+                      chunk=ray_chunk(_unstack(cams, 0)))
     obj_np, q = np.asarray(obj), np.asarray(qpos0)
     V = cams.K.shape[1]
     return np.stack([
