@@ -4,8 +4,13 @@ The 30 paper30 objects (every object shares one compiled program; sizes and mass
 batch elements cycle through them and push through the centre. Images: mjx.ray on the device
 (primitives and padded ray meshes), in the same run as the physics.
 
+``--robot``: the UR5e + Panda scene as one MJX program (vtcm_jax.sim.robot_mjx: inverse
+kinematics, Cartesian controller, contact force), images from the Panda camera seeing the arm's
+links near it. Beside it, in the same run, the CPU MuJoCo robot path (vtcm_jax.sim.robots: one
+push at a time, host-cast images with the arm) per push on the first ``--cpu-ref`` objects.
+
     python benchmarks/bench_sim.py [--sizes 1,30,1000] [--duration 5] [--no-images] [--quick]
-                                   [--repeats 3]
+                                   [--repeats 3] [--robot] [--cpu-ref 30]
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 
 import numpy as np
 
@@ -27,22 +33,42 @@ def main(argv=None):
     ap.add_argument("--no-images", action="store_true", help="physics only")
     ap.add_argument("--quick", action="store_true", help="sizes 1,4 and 1 s pushes")
     ap.add_argument("--repeats", type=int, default=3, help="timed runs after the warm-up")
+    ap.add_argument("--robot", action="store_true", help="the UR5e + Panda scene")
+    ap.add_argument("--cpu-ref", type=int, default=30,
+                    help="with --robot: CPU MuJoCo robot pushes timed as the reference "
+                         "(default 30; 0: none)")
     a = ap.parse_args(argv)
     sizes = [1, 4] if a.quick else [int(s) for s in a.sizes.split(",")]
     duration = 1.0 if a.quick else a.duration
 
+    import jax
     import jax.numpy as jnp
 
     from vtcm_jax.geometry import camera
-    from vtcm_jax.sim import rollout
+    from vtcm_jax.sim import robot_mjx, robots, rollout, scene
     from vtcm_jax.sim.dataset import boundary_push
     from vtcm_jax.sim.objects import paper30
 
     specs = paper30()
-    group = rollout.make_group(specs)
+    group = robot_mjx.group_for(specs) if a.robot else rollout.make_group(specs)
     steps = int(round(duration / rollout.DT))
     n_sub = int(round(rollout.DT / float(group.mjm.opt.timestep)))
-    bench = Bench("bench_sim")
+    bench = Bench("bench_sim_robot" if a.robot else "bench_sim")
+    if a.robot and a.cpu_ref > 0:  # the reference first: it needs no compilation
+        n = min(a.cpu_ref, len(specs))
+        t_phys = t_img = 0.0
+        for i in range(n):
+            rs = robots.RobotScene(specs[i])
+            c, d = boundary_push(specs[i], np.zeros(3), -np.pi / 2)
+            t0 = time.perf_counter()
+            r = robots.push(rs, np.zeros(3), c, d, duration=duration)
+            t1 = time.perf_counter()
+            if not a.no_images:
+                robots.depth_images(rs, r.qpos[1:], r.camera, arm=True)
+            t_phys, t_img = t_phys + t1 - t0, t_img + time.perf_counter() - t1
+        bench.record(engine="mujoco-cpu", pushes=n, duration_s=duration,
+                     physics_s_per_push=t_phys / n, images_s_per_push=t_img / n,
+                     pushes_per_s_with_images=n / (t_phys + t_img))
     for B in sizes:
         obj = np.arange(B) % len(specs)
         cd = [boundary_push(specs[i], np.zeros(3), -np.pi / 2) for i in obj]
@@ -50,26 +76,37 @@ def main(argv=None):
                                jnp.asarray(np.stack([c for c, _ in cd]), jnp.float32),
                                jnp.asarray(np.stack([d for _, d in cd]), jnp.float32),
                                jnp.full((B,), 0.025, jnp.float32))
-        phys = lambda stacked, heights, pb: rollout._push_batch(group, stacked, heights, pb,
-                                                                steps=steps, n_sub=n_sub)
+        if a.robot:
+            pos, R = (jnp.asarray(x) for x in robot_mjx.camera_goal(np.zeros((B, 3))))
+            phys = lambda st, hh, pb, pos=pos, R=R: robot_mjx._push_batch(
+                group, st, hh, pb, pos, R, steps=steps, n_sub=n_sub)
+        else:
+            phys = lambda st, hh, pb: rollout._push_batch(group, st, hh, pb, steps=steps,
+                                                          n_sub=n_sub)
         c_s, r_s = bench.time_jax(phys, group.stacked, group.height, pb, repeats=a.repeats)
-        bench.record(batch=B, duration_s=duration, physics_steps=steps * n_sub,
+        bench.record(engine="mjx", batch=B, duration_s=duration, physics_steps=steps * n_sub,
                      compile_s=c_s, run_s=r_s, pushes_per_s=B / r_s)
         row = bench.rows[-1]  # completed below by the image timings (kept if they time out)
         if not a.no_images:
             res = phys(group.stacked, group.height, pb)
-            cams = rollout.stack_cameras([camera.observation_camera()] * B)
-            chunk = rollout.ray_chunk(camera.observation_camera())
-            img = lambda stacked, rays, obj, q, cams, chunk=chunk: rollout._observations(
-                group, stacked, rays, obj, q, cams, chunk=chunk)
+            if a.robot:
+                cams = robot_mjx.cameras(res)
+                tri = scene.RAY_FACES + group.arm_triangles
+            else:
+                cams = rollout.stack_cameras([camera.observation_camera()] * B)
+                tri = scene.RAY_FACES
+            chunk = rollout.ray_chunk(camera.observation_camera(), tri)
+            img = lambda st, rays, obj, q, cams, chunk=chunk: rollout._observations(
+                group, st, rays, obj, q, cams, chunk=chunk, arm=a.robot)
             ci, ri = bench.time_jax(img, group.stacked, group.rays, pb.obj, res.qpos[:, 1:],
                                     cams, repeats=a.repeats)
-            row.update(images_compile_s=ci, images_run_s=ri,
+            row.update(images_compile_s=ci, images_run_s=ri, frames_per_call=chunk,
                        pushes_per_s_with_images=B / (r_s + ri))
             print(f"  images: compile_s={ci:.4g}, run_s={ri:.4g}, "
                   f"pushes_per_s_with_images={B / (r_s + ri):.4g}", flush=True)
             if os.environ.get("BENCH_AUTOSAVE") == "1":
                 bench.save(quiet=True)
+        jax.clear_caches()
     bench.save()
     return 0
 

@@ -5,8 +5,9 @@
 # is rewritten after each row (BENCH_AUTOSAVE=1), so a step cut short keeps what it measured.
 #
 #   bash benchmarks/run_gpu.sh          # GPU sizes; results/*-gpu.json, copied to $OUT/results
-#   bash benchmarks/run_gpu.sh 1        # its first half (re-estimation, CLI, EMS, roofline)
-#   bash benchmarks/run_gpu.sh 2        # its second half (filter, sweep, UKF, MJX pushes)
+#   bash benchmarks/run_gpu.sh 1        # part 1 (re-estimation, CLI, EMS, roofline)
+#   bash benchmarks/run_gpu.sh 2        # part 2 (MJX robot and free-pusher pushes with images)
+#   bash benchmarks/run_gpu.sh 3        # part 3 (filter, sweep, UKF)
 #   bash benchmarks/run_gpu.sh quick    # tiny sizes (a smoke test of this script, e.g. on a CPU);
 #                                       # results to $BENCH_RESULTS (default /tmp/vtcm-bench-quick)
 # PYTHON selects the interpreter (default: python).
@@ -64,9 +65,10 @@ if [ "$MODE" = quick ]; then
     --steps 3 --repeats 1
   step 60 ukf bench_ukf.py --sizes 1,2 --steps 5 --ref-steps 1 --repeats 1
   step 120 sim bench_sim.py --quick --repeats 1
+  step 240 sim_robot bench_sim.py --robot --quick --repeats 1 --cpu-ref 2
 else
   # part 1 (or full): the end-to-end re-estimation figures first
-  if [ "$MODE" != 2 ]; then
+  if [ "$MODE" = full ] || [ "$MODE" = 1 ]; then
     # 1. batch re-estimation at 1,000/100/1 + the NumPy filter on 1 interaction (host CPU)
     step 170 reestimate bench_reestimate.py --sizes 1000,100,1 --ref-interactions 1 --repeats 2
     # 2. `vtcm estimate` as fresh processes on 1,000 logs, cold and warm compile cache
@@ -76,15 +78,19 @@ else
     # 4. roofline: measured bandwidth / scatter limits and each kernel's fraction
     step 110 roofline roofline.py
   fi
-  if [ "$MODE" != 1 ]; then
-    # 5. dual filter 1/100/1000 + the NumPy filter on 1 interaction
+  if [ "$MODE" = full ] || [ "$MODE" = 2 ]; then
+    # 5. MJX robot pushes with device images at 1/30/1000, the CPU MuJoCo robot on 30 beside
+    step 330 sim_robot bench_sim.py --robot --sizes 1,30,1000 --repeats 1 --cpu-ref 30
+    # 6. MJX free-pusher pushes with device images at 1/30/1000
+    step 200 sim bench_sim.py --sizes 1,30,1000 --repeats 1
+  fi
+  if [ "$MODE" = full ] || [ "$MODE" = 3 ]; then
+    # 7. dual filter 1/100/1000 + the NumPy filter on 1 interaction
     step 80 filter bench_filter.py --sizes 1,100,1000 --ref-interactions 1
-    # 6. sweep over B, C, N (filter + render)
+    # 8. sweep over B, C, N (filter + render)
     step 130 sweep sweep.py --gpu-sizes
-    # 7. UKF pose filter vs filterpy
+    # 9. UKF pose filter vs filterpy
     step 50 ukf bench_ukf.py --sizes 1,100,1000 --ref-steps 2
-    # 8. MJX pushes (slowest: ~25 s compile per program, batch 1000 x 1,000 physics steps)
-    step 600 sim bench_sim.py --sizes 1,30,1000 --repeats 1
   fi
 fi
 echo "=== done in $((SECONDS - start)) s; results in $RES"
