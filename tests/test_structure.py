@@ -24,6 +24,7 @@ JIT_ALLOWED = {
     "pipelines/synthetic.py": 1,  # make_interactions
     "shape/fit.py": 3,  # fit_superquadrics' prepare, round, polish+finish programs
     "shape/segmentation.py": 1,  # segment
+    "sim/robot_mjx.py": 1,  # push_batch (the robot push program)
     "sim/rollout.py": 4,  # push_batch, observations, initial_views programs
     "sim/views.py": 1,  # measure's stereo program
     "util/compile_cache.py": 4,  # the stored-program wrapper itself (jax.jit of fn and Exported)

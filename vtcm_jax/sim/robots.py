@@ -12,7 +12,7 @@ object starts at the origin).
 
 Scene (built with ``mujoco.MjSpec``):
 
-* table, object, support spheres, the three initial-view cameras and every contact setting
+* table, object, its torsion support, the three initial-view cameras and every contact setting
   (elliptic cone, ``impratio``, priorities, frictions, timestep 5 ms, ``implicitfast``) are
   those of :func:`vtcm_jax.sim.scene.scene_xml` (``"mujoco"`` variant, the true shape geom),
   parsed into the spec; its free-floating pusher (slides, servos) and its world-fixed
@@ -71,11 +71,10 @@ result); the three initial views are the MJX scene's world-fixed cameras (two of
 Tracking, force and timing figures (tests/sim/test_robots.py checks the bounds) are in
 benchmarks/README.md, "Figures moved from docstrings".
 
-MJX: ``mujoco.mjx.put_model`` accepts the compiled robot scene (MuJoCo 3.17.0; its meshes never
-collide) and a jitted ``mjx.step`` compiles. This variant runs on CPU MuJoCo all the same: its
-Cartesian controller is host-side NumPy
-between ``mj_step1`` and ``mj_step2`` (an MJX port would move it into the scanned step), and one
-push costs a fraction of a second with nothing to compile.
+MJX: :mod:`vtcm_jax.sim.robot_mjx` runs this push as one batched MJX program (the same
+controller in JAX, the ``"mjx"`` variant of the object's scene), the default of ``vtcm simulate
+--robot ur5e-panda``; this module is its CPU MuJoCo reference (``--engine mujoco``), one push a
+fraction of a second with nothing to compile.
 """
 
 from __future__ import annotations
@@ -205,10 +204,12 @@ def _gripper_spec(root: str, *, visual: bool):
 def scene_spec(obj: ObjectSpec, *, mu_r: float = scene.MU_R, visual: bool = False,
                variant: str = "mujoco"):
     """The robot scene's ``mujoco.MjSpec`` for ``obj`` (module docstring); ``variant`` of the
-    object's scene (:func:`vtcm_jax.sim.scene.scene_xml`): ``"mujoco"`` (true shape, support
-    spheres; CPU MuJoCo) or ``"mjx"`` (the shared contact geometry and torsion support)."""
+    object's scene (:func:`vtcm_jax.sim.scene.scene_xml`): ``"mujoco"`` (the true shape; CPU
+    MuJoCo) or ``"mjx"`` (the shared contact geometry). Both stand on the torsion support, the
+    ellipsoidal limit surface of the MJX scene (see :mod:`vtcm_jax.sim.scene`)."""
     root = asset_dir()
-    s = mujoco.MjSpec.from_string(scene.scene_xml(obj, mu_r=mu_r, variant=variant))
+    s = mujoco.MjSpec.from_string(scene.scene_xml(obj, mu_r=mu_r, variant=variant,
+                                                  support="torsion"))
     for a in list(s.actuators):  # the free pusher's servos, then the pusher
         s.delete(a)
     s.delete(s.body("pusher"))
