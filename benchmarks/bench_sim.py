@@ -63,8 +63,7 @@ def main(argv=None):
             t0 = time.perf_counter()
             r = robots.push(rs, np.zeros(3), c, d, duration=duration)
             t1 = time.perf_counter()
-            if not a.no_images:
-                robots.depth_images(rs, r.qpos[1:], r.camera, arm=True)
+            robots.depth_images(rs, r.qpos[1:], r.camera, arm=True)  # host caster, the arm
             t_phys, t_img = t_phys + t1 - t0, t_img + time.perf_counter() - t1
         bench.record(engine="mujoco-cpu", pushes=n, duration_s=duration,
                      physics_s_per_push=t_phys / n, images_s_per_push=t_img / n,

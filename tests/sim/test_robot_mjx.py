@@ -112,7 +112,9 @@ def test_cli_simulates_with_mjx_and_resumes(run, tmp_path, capsys):
     out = tmp_path / "logs"
     args = ["simulate", "--robot", "ur5e-panda", "--objects", str(spec), "--out", str(out),
             "--pushes", "1", "--duration", str(DURATION), "--seed", "3", "--batch", "2"]
+    n_programs = robot_mjx._push_batch._cache_size()
     assert main(args) == 0
+    assert robot_mjx._push_batch._cache_size() == n_programs  # the fixture's program reused
     first = {f: read_interaction(str(out / f)) for f in ("block-0.h5", "can-0.h5")}
     it = first["block-0.h5"]
     assert it.simulator == "mjx" and it.robot == "ur5e-panda" and it.robot_joints.shape == (11, 13)
