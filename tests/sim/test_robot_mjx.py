@@ -14,9 +14,9 @@ import h5py
 import jax
 import numpy as np
 import pytest
+from robotmodels import needs_models
 
 from vtcm_jax.cli import main
-from vtcm_jax.errors import InputError
 from vtcm_jax.io.logs import read_interaction
 from vtcm_jax.sim import dataset, robot_mjx, robots, rollout
 from vtcm_jax.sim.objects import parse_spec
@@ -29,17 +29,7 @@ SPEC = {"objects": [
 DURATION = 1.0
 
 
-def _have_models() -> bool:
-    try:
-        robots.asset_dir()
-    except InputError:
-        return False
-    return True
-
-
-pytestmark = pytest.mark.skipif(
-    not _have_models(),
-    reason="robosuite's robot models are absent (pip install 'vtcm-jax[robots]')")
+pytestmark = needs_models
 
 
 @pytest.fixture(scope="module")

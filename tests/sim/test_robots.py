@@ -12,6 +12,7 @@ import json
 
 import numpy as np
 import pytest
+from robotmodels import needs_models
 
 from vtcm_jax.cli import main
 from vtcm_jax.errors import InputError
@@ -23,19 +24,6 @@ from vtcm_jax.sim.objects import parse_spec
 HEAVY = {"objects": [{"name": "heavy", "shape": {"type": "box",
                                                  "half_extents": [0.04, 0.03, 0.025]},
                       "mass": 2.0}]}
-
-
-def _have_models() -> bool:
-    try:
-        robots.asset_dir()
-    except InputError:
-        return False
-    return True
-
-
-needs_models = pytest.mark.skipif(
-    not _have_models(),
-    reason="robosuite's robot models are absent (pip install 'vtcm-jax[robots]')")
 
 
 def test_missing_models_message(monkeypatch, tmp_path, capsys):
