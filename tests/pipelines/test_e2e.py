@@ -78,8 +78,11 @@ def test_demo_writes_summary_figures_and_gp(demo):
 def test_simulate_then_estimate_with_the_demo_prior(demo, capsys):
     d, out = demo
     logs = d / "logs"
+    # the sensor model's own noise: extra white noise on the three tare readings (0.3 N gave a
+    # tare std of 0.17 N, a fifth of the light box's 0.88 N sliding force) would make the 25 %
+    # check below a coin toss
     assert main(["simulate", "--objects", str(d / "three.json"), "--out", str(logs),
-                 "--seed", "2", "--force-noise", "0.3"]) == 0
+                 "--seed", "2"]) == 0
     files = sorted(os.listdir(logs))
     assert len(files) == 3
     # the defaults log what a real robot gets: raw whole-scene stereo views (the table fills
