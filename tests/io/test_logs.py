@@ -212,3 +212,19 @@ def test_robot_joints_round_trip_default_and_checks(tmp_path):
         L.validate_interaction(a._replace(robot="none", robot_joints=joints))
     with pytest.raises(InputError, match="robot_joints contains NaN"):
         L.validate_interaction(a._replace(robot_joints=np.full_like(joints, np.nan)))
+
+
+def test_settings_round_trip_and_read_alone(tmp_path):
+    """``/.settings`` (schema 5): written and read back whole, and by ``read_settings`` alone,
+    which reads "" from a file without it and reports a non-HDF5 file as ``read_interaction``
+    does."""
+    p = str(tmp_path / "a.h5")
+    L.write_interaction(p, _inter()._replace(settings='{"seed": 3}'))
+    assert L.read_interaction(p).settings == '{"seed": 3}' == L.read_settings(p)
+    with h5py.File(p, "r+") as f:
+        del f.attrs["settings"]
+    assert L.read_settings(p) == "" == L.read_interaction(p).settings
+    bad = tmp_path / "b.h5"
+    bad.write_text("junk")
+    with pytest.raises(InputError, match="not an HDF5 file"):
+        L.read_settings(str(bad))

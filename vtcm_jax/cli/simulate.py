@@ -12,7 +12,7 @@ from tqdm import tqdm
 from vtcm_jax.cli.common import add_command
 from vtcm_jax.errors import InputError, check_seed
 from vtcm_jax.io.files import check_output_dir
-from vtcm_jax.io.logs import read_interaction, write_interaction
+from vtcm_jax.io.logs import read_settings, write_interaction
 from vtcm_jax.sim import robots, sensors
 from vtcm_jax.sim.dataset import run_pushes, sample_pushes
 from vtcm_jax.sim.rollout import spec_key
@@ -155,16 +155,17 @@ def run(args) -> int:
 
 
 def _logged(pushes, path, settings: str) -> set:
-    """``(obj, k)`` of the pushes whose log in the output folder is complete and made with
-    ``settings``; raises InputError (before any work) for a log made with other settings or an
-    unreadable one (the user decides what happens to it: nothing is overwritten)."""
+    """``(obj, k)`` of the pushes whose log in the output folder was made with ``settings``
+    (logs are written atomically, so one that opens is complete); raises InputError (before any
+    work) for a log made with other settings or an unreadable one (the user decides what
+    happens to it: nothing is overwritten)."""
     done = set()
     for p in pushes:
         f = path(p)
         if not os.path.exists(f):
             continue
         try:
-            theirs = read_interaction(f).settings
+            theirs = read_settings(f)
         except InputError as e:
             raise InputError(f"{e}; move it away to simulate again") from None
         if theirs != settings:

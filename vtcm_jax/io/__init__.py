@@ -49,6 +49,7 @@ from vtcm_jax.io.logs import CameraRecord as CameraRecord
 from vtcm_jax.io.logs import Field as Field
 from vtcm_jax.io.logs import Interaction as Interaction
 from vtcm_jax.io.logs import read_interaction as read_interaction
+from vtcm_jax.io.logs import read_settings as read_settings
 from vtcm_jax.io.logs import schema_table as schema_table
 from vtcm_jax.io.logs import validate_interaction as validate_interaction
 from vtcm_jax.io.logs import write_interaction as write_interaction

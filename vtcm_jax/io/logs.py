@@ -467,17 +467,33 @@ def _read_field(f, fld: Field, file: str):
 
 
 def read_interaction(path: str) -> Interaction:
-    """Read and validate one interaction file (schema versions 1 and 2). Raises
+    """Read and validate one interaction file (schema versions 1 to 5). Raises
     :class:`InputError` naming the file and the field; a truncated or corrupt HDF5 file is an
     InputError too."""
+    return _with_file(path, _read_open)
 
+
+def read_settings(path: str) -> str:
+    """The ``vtcm simulate`` settings (``/.settings``, JSON; "" when absent) of an interaction
+    file, reading nothing else: what a resumed run compares. Errors as :func:`read_interaction`."""
+    fld = next(x for x in FIELDS if x.attr == "settings")
+
+    def settings(f, path):
+        _check_version(f, path)
+        return _convert(fld, _read_field(f, fld, path), path)
+
+    return _with_file(path, settings)
+
+
+def _with_file(path: str, fn):
+    """``fn(open h5py.File, path)``, with h5py's errors turned into InputErrors naming ``path``."""
     if not os.path.isfile(path):
         raise InputError(f"{path}: no such file")
     try:
         if not h5py.is_hdf5(path):
             raise InputError(f"{path}: not an HDF5 file")
         with h5py.File(path, "r") as f:
-            return _read_open(f, path)
+            return fn(f, path)
     except InputError:
         raise
     except OSError as e:  # h5py: truncated file, bad superblock, unreadable chunk, ...
@@ -489,6 +505,15 @@ def read_interaction(path: str) -> Interaction:
 
 
 def _read_open(f, path: str) -> Interaction:
+    _check_version(f, path)
+    for grp in ("/object", "/cameras", "/initial_views", "/push", "/steps",
+                *(f"/cameras/{n}" for n in CAMERA_NAMES)):
+        if grp not in f:
+            raise InputError(f"{path}: missing group {grp}")
+    return _collect(lambda fld, cam: _read_field(f, fld, path), path)
+
+
+def _check_version(f, path: str) -> None:
     ver = f.attrs.get("schema_version")
     if ver is None:
         raise InputError(f"{path}: missing attribute schema_version")
@@ -499,8 +524,3 @@ def _read_open(f, path: str) -> Interaction:
     if ver not in READABLE_VERSIONS:
         raise InputError(f"{path}: schema_version {ver} is not supported "
                          f"(expected one of {', '.join(map(str, READABLE_VERSIONS))})")
-    for grp in ("/object", "/cameras", "/initial_views", "/push", "/steps",
-                *(f"/cameras/{n}" for n in CAMERA_NAMES)):
-        if grp not in f:
-            raise InputError(f"{path}: missing group {grp}")
-    return _collect(lambda fld, cam: _read_field(f, fld, path), path)

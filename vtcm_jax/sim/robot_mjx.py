@@ -182,9 +182,9 @@ def push_one(group, leaves, height, pose0, contact, direction, speed, cam_pos0, 
     qpos = jnp.asarray(m.qpos0).at[ids.obj_q].set(
         jnp.stack([pose0[0], pose0[1], 0.0, pose0[2]]))
     f32 = lambda x: jnp.asarray(x, jnp.float32)
-    q_pa, e_pa = _ik(m, qpos, ids.cam_site, int(group.mjm.site_bodyid[ids.cam_site]), ids.pa_q,
-                     ids.pa_v, f32(ids.pa_lo), f32(ids.pa_hi), cam_pos0, cam_R,
-                     f32(robots.PANDA_HOME), f32(robots.PANDA_HOME))
+    q_pa, e_pa = _ik(m, qpos, ids.cam_site, ids.cam_body, ids.pa_q, ids.pa_v, f32(ids.pa_lo),
+                     f32(ids.pa_hi), cam_pos0, cam_R, f32(robots.PANDA_HOME),
+                     f32(robots.PANDA_HOME))
     qpos = qpos.at[ids.pa_q].set(q_pa)
     q_ur, e_ur = _ik(m, qpos, ids.tip, ids.tip_body, ids.ur_q, ids.ur_v, f32(ids.ur_lo),
                      f32(ids.ur_hi), start, tool_R, f32(robots.UR5E_HOME))
@@ -246,11 +246,9 @@ def camera_goal(pose0) -> tuple[np.ndarray, np.ndarray]:
     ``[B, 3]`` (the observation camera of each start, :func:`vtcm_jax.geometry.camera.
     observation_camera`) and the site rotation ``[3, 3]`` (the same for every start)."""
     cam = cam_mod.observation_camera()
-    Rcw = np.asarray(cam.R_cw, np.float64)
-    R_site = np.stack([Rcw[0], -Rcw[1], -Rcw[2]], 1)  # MuJoCo camera: x right, y up, looks -z
     pos = np.asarray(cam.position, np.float64)[None] + np.c_[np.asarray(pose0)[:, :2],
                                                              np.zeros(len(pose0))]
-    return pos.astype(np.float32), R_site.astype(np.float32)
+    return pos.astype(np.float32), robots.site_rotation(cam).astype(np.float32)
 
 
 def push_batch(group: rollout.SimGroup, batch: rollout.PushBatch, *, duration: float = 5.0,

@@ -259,6 +259,7 @@ class RobotIds:
         self.pad_geom = gid("ur5e/pad")
         self.tip, self.cam_site = sid("ur5e/tip"), sid("panda/camera")
         self.tip_body = int(m.site_bodyid[self.tip])
+        self.cam_body = int(m.site_bodyid[self.cam_site])
 
         def arm(prefix, n):
             js = [j for j in range(m.njnt)
@@ -355,11 +356,17 @@ def camera_pose(rs: RobotScene, target=(0.0, 0.0)):
     and the resulting :class:`vtcm_jax.geometry.camera.Camera` (from the reached site pose)."""
 
     cam = cam_mod.observation_camera(tuple(float(v) for v in target))
-    Rcw = np.asarray(cam.R_cw, np.float64)
-    R_site = np.stack([Rcw[0], -Rcw[1], -Rcw[2]], 1)  # MuJoCo camera: x right, y up, looks -z
     q = solve_ik(rs, rs.cam_site, rs.pa_q, rs.pa_v, np.asarray(cam.position, np.float64),
-                 R_site, q0=PANDA_HOME, posture=PANDA_HOME)
+                 site_rotation(cam), q0=PANDA_HOME, posture=PANDA_HOME)
     return q, cam
+
+
+def site_rotation(cam) -> np.ndarray:
+    """World rotation ``[3, 3]`` of a MuJoCo camera site (x right, y up, looking along -z) with
+    the view of ``cam`` (OpenCV: x right, y down, looking along +z); the inverse of
+    :func:`camera_from_site`."""
+    Rcw = np.asarray(cam.R_cw, np.float64)
+    return np.stack([Rcw[0], -Rcw[1], -Rcw[2]], 1)
 
 
 class RobotPush(NamedTuple):

@@ -26,8 +26,8 @@ views give world points of the object (the first hits on its shape geom). Two ca
   over pixels, mapped over frames and pushes in chunks, :func:`ray_chunk`). It casts the
   box and ellipsoid primitives and, for every other object, the ray mesh ``r_mesh`` of the
   ``"mjx"`` variant (MJX 3.17's ray has no cylinder): :func:`vtcm_jax.sim.scene.ray_mesh`, padded
-  to one size, whose vertices and faces :func:`make_group` makes model data (stacked per object
-  like the other varying fields), so one compiled program serves every object.
+  to one size and stacked per object (``SimGroup.rays``), which :func:`depth_image` puts into
+  the model's mesh arrays, so one compiled program serves every object.
 
 ``method="auto"`` uses ``"mjx"`` on an accelerator when every object of the batch allows it
 (all but meshes over the ray-mesh budget), else ``"cpu"``: on a CPU the C caster, with nothing
@@ -52,8 +52,6 @@ from vtcm_jax.sim import scene
 from vtcm_jax.sim.objects import ObjectSpec
 
 DT = 0.1  # s, control / sensor period
-# frames per mjx.ray call: a frame's 4,096 rays x 512 triangles, a chunk's intermediates ~0.1 GB
-# a frame; more frames per call keep a GPU busy, fewer bound the memory of a CPU
 # frames per mjx.ray call: as many as keep one float32 intermediate [frames, rays, triangles]
 # under RAY_BUDGET elements (1 GiB on an accelerator, 128 MiB on a CPU), at most RAY_CHUNK_MAX
 RAY_BUDGET = {"cpu": 2**25}
@@ -134,7 +132,7 @@ def make_group(specs: list[ObjectSpec], build=None, render_build=None) -> SimGro
     ``build(spec) -> MjModel`` compiles one object's ``"mjx"``-variant scene and
     ``render_build(spec)`` its true-shape scene for the host caster (defaults: the free pusher,
     :func:`vtcm_jax.sim.scene.build_model`; the robot scene:
-    :func:`vtcm_jax.sim.robots.make_group`)."""
+    :func:`vtcm_jax.sim.robot_mjx.make_group`)."""
     from mujoco import mjx
 
     keys = {s.group_key for s in specs}
