@@ -44,9 +44,9 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=1000)
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
-    from vtcm_jax.cli import single_thread_eigen
+    from vtcm_jax.cli import avoid_cpu_wedge
 
-    single_thread_eigen()  # before the first computation: XLA's CPU pool can wedge (cli.main)
+    avoid_cpu_wedge()  # before the first computation: XLA's CPU pool can wedge (cli.main)
     compile_cache.enable()
     out = a.out or bench_results_dir()
     cells = [tuple(float(v) for v in c.split(":")) for c in a.cells.split(",")]

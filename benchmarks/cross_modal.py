@@ -138,10 +138,10 @@ def main(argv=None) -> int:
     ap.add_argument("--alpha", type=float, default=None)
     args = ap.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
-    from vtcm_jax.cli import single_thread_eigen
+    from vtcm_jax.cli import avoid_cpu_wedge
     from vtcm_jax.util import compile_cache
 
-    single_thread_eigen()  # before the first computation: XLA's CPU pool can wedge (cli.main)
+    avoid_cpu_wedge()  # before the first computation: XLA's CPU pool can wedge (cli.main)
     compile_cache.enable()  # each (form, set size) compiles once per machine
     sets = args.sets.split(",")
     seeds = [int(s) for s in args.seeds.split(",") if s]

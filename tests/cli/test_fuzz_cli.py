@@ -525,16 +525,18 @@ def test_bench_writes_outside_the_tree_unless_update_tables(monkeypatch, tmp_pat
     assert str(tmp_path) in capsys.readouterr().out  # the folder is printed
 
 
-def test_single_thread_eigen_keeps_the_users_flag(monkeypatch):
-    from vtcm_jax.cli import single_thread_eigen
+def test_avoid_cpu_wedge_keeps_the_users_flag(monkeypatch):
+    from vtcm_jax.cli import avoid_cpu_wedge
+    from vtcm_jax.cli.main import NO_WEDGE_FLAG
 
     monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
-    single_thread_eigen()
+    avoid_cpu_wedge()
     assert os.environ["XLA_FLAGS"].split() == ["--xla_force_host_platform_device_count=2",
-                                               "--xla_cpu_multi_thread_eigen=false"]
-    monkeypatch.setenv("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=true")
-    single_thread_eigen()
-    assert os.environ["XLA_FLAGS"] == "--xla_cpu_multi_thread_eigen=true"
+                                               NO_WEDGE_FLAG]
+    mine = "--xla_cpu_enable_concurrency_optimized_scheduler=true"
+    monkeypatch.setenv("XLA_FLAGS", mine)
+    avoid_cpu_wedge()
+    assert os.environ["XLA_FLAGS"] == mine
     monkeypatch.delenv("XLA_FLAGS")
-    single_thread_eigen()
-    assert os.environ["XLA_FLAGS"] == "--xla_cpu_multi_thread_eigen=false"
+    avoid_cpu_wedge()
+    assert os.environ["XLA_FLAGS"] == NO_WEDGE_FLAG

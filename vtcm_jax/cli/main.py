@@ -8,8 +8,8 @@ writing, 2 bad arguments or input, 130 interrupted.
 The console script (``main()`` without arguments) also turns on JAX's persistent compilation
 cache (:mod:`vtcm_jax.util.compile_cache`), and every call keeps MuJoCo MJX's "Failed to import
 warp" lines (the optional GPU backend, absent on a CPU install) off stdout. Every call made
-before JAX has started its backend runs XLA's CPU kernels on single-threaded Eigen
-(:func:`single_thread_eigen`).
+before JAX has started its backend turns off the XLA CPU scheduling that wedges jaxlib 0.10's
+batched LAPACK calls (:func:`avoid_cpu_wedge`).
 """
 
 from __future__ import annotations
@@ -105,6 +105,9 @@ class _QuietWarpFinder(importlib.abc.MetaPathFinder):
         return spec
 
 
+NO_WEDGE_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
+
+
 def silence_mjx_warp() -> None:
     """Install the import hook that keeps MJX's "Failed to import warp" lines off stdout
     (idempotent; a no-op once ``mujoco.mjx`` has been imported)."""
@@ -112,22 +115,23 @@ def silence_mjx_warp() -> None:
         sys.meta_path.insert(0, _QuietWarpFinder())
 
 
-def single_thread_eigen() -> None:
-    """Add ``--xla_cpu_multi_thread_eigen=false`` to ``XLA_FLAGS`` unless the user set that flag.
+def avoid_cpu_wedge() -> None:
+    """Add ``--xla_cpu_enable_concurrency_optimized_scheduler=false`` to ``XLA_FLAGS`` unless
+    the user set that flag.
 
-    XLA's CPU runtime can wedge its thread pool on large vmapped programs: every worker
-    parked, the result never ready, no CPU used. Here `vtcm study` and the lifelong loop of
-    `benchmarks/cross_modal.py` both hung so on 2026-12-17 (jax 0.10.2, 2 cores), two pool
-    workers waiting inside a batched LAPACK call (``jax::ParallelBatchMap``) for tasks of the
-    same pool. PyAutoFit's issue 1530 measured 14 hangs in 16 runs of a similar wedge with the
-    multi-threaded Eigen pool and none in 12 without; here, with the flag, the cross-modal loop
-    ran 5 seeds without a hang but `vtcm study` still hung once, so it lowers the risk and does
-    not remove it. Costs about 15 % of CPU speed. Only effective before the first computation
-    (JAX reads the flags when it starts its backend); no effect on GPUs.
+    With jax/jaxlib 0.10.2 XLA's CPU runtime wedges when two batched LAPACK calls (Cholesky,
+    eigh, solve: ``jax::ParallelBatchMap``) run at once: each pool worker waits for chunks it
+    queued on its own pool, nothing runs, the result is never ready and no CPU is used. A jitted
+    pair of batched Choleskys hangs within a second on the 2-core CPU; the lifelong loop's
+    vmapped GP refits and `vtcm study` hung so (2026-12-17/18). XLA's concurrency-optimised
+    scheduler is what places independent LAPACK calls side by side; without it the same program
+    ran 2,000 times in each of four runs (``tests/cli/test_cpu_wedge.py``). jaxlib 0.11 runs the
+    fan-out inline. Only effective before the first computation (JAX reads the flags when it
+    starts its backend); no effect on GPUs.
     """
     flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_multi_thread_eigen" not in flags:
-        os.environ["XLA_FLAGS"] = (flags + " --xla_cpu_multi_thread_eigen=false").strip()
+    if "xla_cpu_enable_concurrency_optimized_scheduler" not in flags:
+        os.environ["XLA_FLAGS"] = (flags + " " + NO_WEDGE_FLAG).strip()
 
 
 def main(argv: list[str] | None = None, *, compile_cache: bool | None = None) -> int:
@@ -140,7 +144,7 @@ def main(argv: list[str] | None = None, *, compile_cache: bool | None = None) ->
         parser.print_help()
         return 2
     silence_mjx_warp()
-    single_thread_eigen()
+    avoid_cpu_wedge()
     if compile_cache if compile_cache is not None else argv is None:
         cache.enable()
     try:
