@@ -64,9 +64,14 @@ def prepared(set_name, seed, cache_dir):
 
 
 def run_one(prep, seed, *, form, alpha, calibrated=True, options=F.FilterOptions(),
-            baselines=None):
-    """All arms on one prepared scene; returns a flat dict of figures."""
+            baselines=None, contact_gain=None):
+    """All arms on one prepared scene; returns a flat dict of figures. ``contact_gain`` (if
+    given) replaces the filter's push-model gain (the literal settings use 0)."""
     data, dt = prep.data, prep.dt
+    if contact_gain is not None:
+        push = data.model.push
+        cg = jnp.full_like(push.contact_gain, contact_gain)
+        data = data._replace(model=data.model._replace(push=push._replace(contact_gain=cg)))
     n = data.beta.shape[0]
     gt = np.asarray(data.gt_mass, np.float64)
     params = F.default_params()
@@ -136,6 +141,10 @@ def main(argv=None) -> int:
                                                   "cross_modal"))
     ap.add_argument("--form", default=None, help="report with this form (default: sweep/library)")
     ap.add_argument("--alpha", type=float, default=None)
+    ap.add_argument("--literal", action="store_true",
+                    help="every arm with the paper's literal settings (pipelines.study.LITERAL: "
+                         "joint weights, plain 1/C draws, Liu-West h^2 V, contact_gain 0, the "
+                         "printed surprise at --alpha, default the library's)")
     args = ap.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
     from vtcm_jax.cli import avoid_cpu_wedge
@@ -171,12 +180,20 @@ def main(argv=None) -> int:
         if args.form is None:
             form, alpha = choose(rows)
         doc["sweep"] = [dict(form=f, alpha=a, runs=rs) for (f, a), rs in rows.items()]
+    lit = {}
+    if args.literal:
+        from vtcm_jax.pipelines.study import LITERAL
+
+        lit = dict(options=LITERAL["options"], contact_gain=LITERAL["contact_gain"])
+        form = LITERAL["form"]
+        doc["literal"] = dict(filter_options=LITERAL["options"]._asdict(),
+                              contact_gain=LITERAL["contact_gain"])
     doc.update(form=form, alpha=alpha)
     res = {}
     for set_name in sets:
         for seed in seeds:
             prep = prepared(set_name, seed, args.out)
-            r, _ = run_one(prep, seed, form=form, alpha=alpha)
+            r, _ = run_one(prep, seed, form=form, alpha=alpha, **lit)
             r["seed"] = seed
             res.setdefault(set_name, []).append(r)
             print(f"{set_name} seed {seed}: early cm/flat {r['cm']['mse_early']:.4g}/"
@@ -185,7 +202,8 @@ def main(argv=None) -> int:
                   flush=True)
     doc["results"] = res
     doc["seconds"] = time.time() - t0
-    md = (f"Cross-modal figures, surprise {form} alpha {alpha:g}; {doc['machine']}, jax "
+    md = (f"Cross-modal figures{', literal settings' if args.literal else ''}, surprise "
+          f"{form} alpha {alpha:g}; {doc['machine']}, jax "
           f"{doc['jax']}, {doc['date']}, {doc['seconds']:.0f} s (scene preparation cached).\n\n"
           + table(res) + "\n")
     with open(os.path.join(args.out, "cross_modal.json"), "w") as f:

@@ -8,6 +8,9 @@ of :mod:`~vtcm_jax.render`), and the lifelong loop whose surprise rule keeps the
 sparse (:mod:`~vtcm_jax.loop`). :mod:`~vtcm_jax.sim` stands in for the robot, :mod:`~vtcm_jax.io`
 holds logs, clouds and priors, :mod:`~vtcm_jax.pipelines` the jobs behind the ``vtcm`` command
 (:mod:`~vtcm_jax.cli`). ARCHITECTURE.md describes the layout.
+
+Importing the package adds one XLA flag unless it is set (:mod:`vtcm_jax.util.cpu_flags`):
+jaxlib 0.10's CPU runtime otherwise deadlocks on batched linear algebra.
 """
 
 from vtcm_jax import cmgp as cmgp
@@ -36,4 +39,8 @@ from vtcm_jax.pipelines import synthetic as synthetic
 from vtcm_jax.shape import SuperquadricFit as SuperquadricFit
 from vtcm_jax.shape import fit_superquadric as fit_superquadric
 from vtcm_jax.shape import fit_superquadrics as fit_superquadrics
+from vtcm_jax.util.cpu_flags import avoid_cpu_wedge as _avoid_cpu_wedge
 from vtcm_jax.version import __version__ as __version__
+
+# no module above computes at import, so JAX's backend has not started and reads the flag
+_avoid_cpu_wedge()

@@ -1,8 +1,9 @@
-"""The CLI's XLA flag keeps jaxlib 0.10's batched LAPACK calls from wedging the CPU pool.
+"""The XLA flag set by ``import vtcm_jax`` keeps jaxlib 0.10's batched LAPACK calls from
+wedging the CPU pool.
 
 Without the flag, this program (two batched Choleskys and a batched eigh in one jitted call)
 hangs within its first few hundred calls on the 2-core CPU: every pool worker waits in
-``jax::ParallelBatchMap`` for chunks queued on its own pool (vtcm_jax.cli.main.avoid_cpu_wedge).
+``jax::ParallelBatchMap`` for chunks queued on its own pool (vtcm_jax.util.cpu_flags).
 The child runs in a fresh process, since XLA reads its flags once per process.
 """
 
@@ -17,8 +18,9 @@ import pytest
 CHILD = """
 import os
 os.environ.pop("XLA_FLAGS", None)
-from vtcm_jax.cli import avoid_cpu_wedge
-avoid_cpu_wedge()
+import vtcm_jax  # sets the flag: no module computes at import, so the backend reads it
+from jax._src import xla_bridge
+assert not xla_bridge.backends_are_initialized()
 import jax, jax.numpy as jnp
 n = 16
 def f(a, b, c):
@@ -41,6 +43,6 @@ def test_batched_lapack_calls_do_not_wedge():
         p = subprocess.run([sys.executable, "-c", CHILD], env=env, capture_output=True,
                            text=True, timeout=240)
     except subprocess.TimeoutExpired:
-        pytest.fail("batched LAPACK calls wedged the XLA CPU pool despite avoid_cpu_wedge()")
+        pytest.fail("batched LAPACK calls wedged the XLA CPU pool despite the flag")
     assert p.returncode == 0, p.stderr[-2000:]
     assert "done" in p.stdout and "concurrency_optimized_scheduler=false" in p.stdout

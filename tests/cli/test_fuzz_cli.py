@@ -527,7 +527,7 @@ def test_bench_writes_outside_the_tree_unless_update_tables(monkeypatch, tmp_pat
 
 def test_avoid_cpu_wedge_keeps_the_users_flag(monkeypatch):
     from vtcm_jax.cli import avoid_cpu_wedge
-    from vtcm_jax.cli.main import NO_WEDGE_FLAG
+    from vtcm_jax.util.cpu_flags import NO_WEDGE_FLAG
 
     monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
     avoid_cpu_wedge()

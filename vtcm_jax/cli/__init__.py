@@ -6,7 +6,7 @@ imports happen inside ``func``. :mod:`vtcm_jax.util.compile_cache` turns on JAX'
 compilation cache for the console script.
 """
 
-from vtcm_jax.cli.main import avoid_cpu_wedge as avoid_cpu_wedge
 from vtcm_jax.cli.main import build_parser as build_parser
 from vtcm_jax.cli.main import main as main
 from vtcm_jax.cli.main import silence_mjx_warp as silence_mjx_warp
+from vtcm_jax.util.cpu_flags import avoid_cpu_wedge as avoid_cpu_wedge

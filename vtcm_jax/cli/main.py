@@ -9,7 +9,7 @@ The console script (``main()`` without arguments) also turns on JAX's persistent
 cache (:mod:`vtcm_jax.util.compile_cache`), and every call keeps MuJoCo MJX's "Failed to import
 warp" lines (the optional GPU backend, absent on a CPU install) off stdout. Every call made
 before JAX has started its backend turns off the XLA CPU scheduling that wedges jaxlib 0.10's
-batched LAPACK calls (:func:`avoid_cpu_wedge`).
+batched LAPACK calls (:func:`vtcm_jax.util.cpu_flags.avoid_cpu_wedge`).
 """
 
 from __future__ import annotations
@@ -20,12 +20,13 @@ import importlib
 import importlib.abc
 import importlib.machinery
 import io
-import os
 import re
 import sys
 
 from vtcm_jax.errors import InputError
 from vtcm_jax.util import compile_cache as cache
+from vtcm_jax.util.cpu_flags import NO_WEDGE_FLAG as NO_WEDGE_FLAG
+from vtcm_jax.util.cpu_flags import avoid_cpu_wedge
 from vtcm_jax.version import __version__
 
 # subcommand modules, in the order --help lists them; each has register(subparsers)
@@ -105,33 +106,11 @@ class _QuietWarpFinder(importlib.abc.MetaPathFinder):
         return spec
 
 
-NO_WEDGE_FLAG = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
-
-
 def silence_mjx_warp() -> None:
     """Install the import hook that keeps MJX's "Failed to import warp" lines off stdout
     (idempotent; a no-op once ``mujoco.mjx`` has been imported)."""
     if not any(isinstance(f, _QuietWarpFinder) for f in sys.meta_path):
         sys.meta_path.insert(0, _QuietWarpFinder())
-
-
-def avoid_cpu_wedge() -> None:
-    """Add ``--xla_cpu_enable_concurrency_optimized_scheduler=false`` to ``XLA_FLAGS`` unless
-    the user set that flag.
-
-    With jax/jaxlib 0.10.2 XLA's CPU runtime wedges when two batched LAPACK calls (Cholesky,
-    eigh, solve: ``jax::ParallelBatchMap``) run at once: each pool worker waits for chunks it
-    queued on its own pool, nothing runs, the result is never ready and no CPU is used. A jitted
-    pair of batched Choleskys hangs within a second on the 2-core CPU; the lifelong loop's
-    vmapped GP refits and `vtcm study` hung so (2026-12-17/18). XLA's concurrency-optimised
-    scheduler is what places independent LAPACK calls side by side; without it the same program
-    ran 2,000 times in each of four runs (``tests/cli/test_cpu_wedge.py``). jaxlib 0.11 runs the
-    fan-out inline. Only effective before the first computation (JAX reads the flags when it
-    starts its backend); no effect on GPUs.
-    """
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_enable_concurrency_optimized_scheduler" not in flags:
-        os.environ["XLA_FLAGS"] = (flags + " " + NO_WEDGE_FLAG).strip()
 
 
 def main(argv: list[str] | None = None, *, compile_cache: bool | None = None) -> int:

@@ -3,11 +3,13 @@ compiled programs' caches.
 
 * :mod:`~vtcm_jax.util.padding`: the one capacity rule (powers of two) and the padding helpers;
 * :mod:`~vtcm_jax.util.sharding`: a batch axis split over devices and hosts;
+* :mod:`~vtcm_jax.util.cpu_flags`: the XLA flag that keeps the CPU runtime from wedging;
 * :mod:`~vtcm_jax.util.compile_cache`: JAX's persistent compilation cache and ``jit``, whose
   programs a later ``vtcm`` process loads without tracing them.
 """
 
 from vtcm_jax.util import compile_cache as compile_cache
+from vtcm_jax.util import cpu_flags as cpu_flags
 from vtcm_jax.util import padding as padding
 from vtcm_jax.util import sharding as sharding
 from vtcm_jax.util.compile_cache import ENV_DIR as ENV_DIR
@@ -16,6 +18,8 @@ from vtcm_jax.util.compile_cache import cache_dir as cache_dir
 from vtcm_jax.util.compile_cache import disable_programs as disable_programs
 from vtcm_jax.util.compile_cache import enable as enable
 from vtcm_jax.util.compile_cache import jit as jit
+from vtcm_jax.util.cpu_flags import NO_WEDGE_FLAG as NO_WEDGE_FLAG
+from vtcm_jax.util.cpu_flags import avoid_cpu_wedge as avoid_cpu_wedge
 from vtcm_jax.util.padding import MIN_CAPACITY as MIN_CAPACITY
 from vtcm_jax.util.padding import capacity as capacity
 from vtcm_jax.util.padding import fixed_size_cloud as fixed_size_cloud
