@@ -11,10 +11,15 @@ MuJoCo in two modes:
 * ``realistic``: whole-scene views through the stereo model, fused and segmented
   (vtcm_jax.segment: RANSAC table, largest cluster).
 
+``--robot``: the UR5e + Panda scene (vtcm_jax.sim.robots) instead, the UR5e holding the pad at
+its approach start (the inverse kinematics of the push's first step); the whole-scene views see
+the arms, and ``realistic`` removes them by the robot's self-filter at those joints
+(``robots.self_filter``) before the segmentation.
+
 Each cloud is fitted by ``shape.fit_superquadrics(..., table=True)`` (library defaults) and
 scored by tests/shapegen.py's two-sided surface distance / size (the shape tests' error).
 
-    python benchmarks/perception_shape.py --seeds 0,1,2
+    python benchmarks/perception_shape.py --seeds 0,1,2 [--robot]
 """
 
 from __future__ import annotations
@@ -43,8 +48,10 @@ from vtcm_jax.util import compile_cache  # noqa: E402
 MODES = ("oracle", "oracle_noisy", "realistic")
 
 
-def clouds_for_seed(specs, meshes, seed: int):
+def clouds_for_seed(specs, meshes, seed: int, robot: bool = False):
     """(truth dicts, {mode: list of [M, 3] clouds}, segmentation figures) of one seed."""
+    if robot:
+        from vtcm_jax.sim import robots
     rng = np.random.default_rng(1000 + seed)
     key = jax.random.key(seed)
     truth, out, figs = [], {m: [] for m in MODES}, []
@@ -55,10 +62,18 @@ def clouds_for_seed(specs, meshes, seed: int):
         cams = cam_mod.initial_view_cameras(tuple(pose[:2]))
         cb = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *cams)
         k_m, k_s = jax.random.split(jax.random.fold_in(key, i))
-        oracle = views.cast_views(spec, pose, pad, cams, mode="oracle")
-        whole = views.cast_views(spec, pose, pad, cams)
+        if robot:  # the arms where the push starts
+            rs = robots.scene_of(spec)
+            j0 = robots.joint_path(rs, robots.push(rs, pose, contact, direction,
+                                                   duration=0.1).qpos[:1])[0]
+            oracle = robots.cast_views(rs, pose, j0, cams, mode="oracle")
+            whole = robots.cast_views(rs, pose, j0, cams)
+        else:
+            oracle = views.cast_views(spec, pose, pad, cams, mode="oracle")
+            whole = views.cast_views(spec, pose, pad, cams)
         meas = views.measure(whole, cams, key=k_m)
-        pts, valid = seg_mod.fuse(cb, jnp.asarray(meas.depth))
+        depth = robots.self_filter(meas.depth, j0, cams) if robot else meas.depth
+        pts, valid = seg_mod.fuse(cb, jnp.asarray(depth))
         pts, valid = np.asarray(pts), np.asarray(valid)
         po, vo = seg_mod.fuse(cb, jnp.asarray(oracle.depth))
         out["oracle"].append(np.asarray(po)[np.asarray(vo)])
@@ -70,6 +85,7 @@ def clouds_for_seed(specs, meshes, seed: int):
         lab = meas.labels.reshape(-1)
         figs.append(dict(name=name, table_removed=float(1 - keep[lab == scene.LABEL_TABLE].mean()),
                          object_kept=float(keep[lab == scene.LABEL_OBJECT].mean()),
+                         robot_kept=float(keep[lab == scene.LABEL_ROBOT].sum()),
                          outliers_kept=float(np.mean(lab[keep] != scene.LABEL_OBJECT))))
         posed = mesh.copy()
         T = np.eye(4)
@@ -85,23 +101,25 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="0")
     ap.add_argument("--objects", type=int, default=30, help="first N paper30 objects")
+    ap.add_argument("--robot", action="store_true", help="the UR5e + Panda scene")
     a = ap.parse_args(argv)
     compile_cache.enable()
     specs = objects.paper30()[: a.objects]
     meshes = shapegen.object_meshes()[: a.objects]
-    bench = Bench("perception_shape")
+    bench = Bench("perception_shape_robot" if a.robot else "perception_shape")
     errs = {m: [] for m in MODES}
     names = []
     for seed in (int(s) for s in a.seeds.split(",")):
         t0 = time.perf_counter()
-        truth, clouds, figs = clouds_for_seed(specs, meshes, seed)
+        truth, clouds, figs = clouds_for_seed(specs, meshes, seed, robot=a.robot)
         t_views = time.perf_counter() - t0
         seg_fig = {k: [f[k] for f in figs] for k in ("table_removed", "object_kept",
-                                                     "outliers_kept")}
+                                                     "outliers_kept", "robot_kept")}
         print(f"seed {seed}: views+segmentation {t_views:.1f} s; table removed min "
               f"{min(seg_fig['table_removed']):.4f}, object kept min "
               f"{min(seg_fig['object_kept']):.4f}, outliers kept median "
-              f"{np.median(seg_fig['outliers_kept']):.4f}", flush=True)
+              f"{np.median(seg_fig['outliers_kept']):.4f}, robot points kept max "
+              f"{max(seg_fig['robot_kept']):.0f}", flush=True)
         names += [t["name"] for t in truth]
         for mode in MODES:
             pts, mask = pointcloud.pad_clouds(clouds[mode])

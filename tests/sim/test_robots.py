@@ -114,6 +114,7 @@ def test_cli_writes_valid_logs(tmp_path, monkeypatch):
     assert inter.view_depth.shape[0] == 3 and len(inter.cloud) > 500
     assert inter.mass == pytest.approx(2.0)
     assert inter.robot == "ur5e-panda" and inter.simulator == "mujoco"
+    assert inter.perception == "realistic"  # raw whole-scene views, the arms in them
     assert inter.robot_joints.shape == (11, 13)  # the joint path that masks the arm
     # re-estimation masks the arm from the joint path (pipelines.reestimate.build_inputs)
     res = tmp_path / "est.json"
@@ -123,7 +124,7 @@ def test_cli_writes_valid_logs(tmp_path, monkeypatch):
                  "--sigma-points", "16"]) == 0
     (r,) = json.loads(res.read_text())["results"].values()
     assert np.isfinite(r["mass_mean"]) and abs(r["mass_mean"] - 2.0) < 0.5
-    assert calls == [1]
+    assert len(calls) == 4  # the self-filter of the 3 realistic views, then the push's mask
     # the FT 300-S readings are untared: the approach window's mean is the offset
     assert inter.approach_forces.shape == (3, 2)
     f = np.linalg.norm(inter.forces[3:] - inter.approach_forces.mean(0), axis=1)
@@ -193,3 +194,54 @@ def test_arm_hides_part_of_the_object_and_its_mask_covers_it():
     m = np.asarray(res.means)
     assert np.linalg.norm(m[1, -1, :2] - m[0, -1, :2]) < 2e-3
     assert np.linalg.norm(m[0, -1, :2] - r.poses[-1, :2]) < 3e-3  # and both track the box
+
+
+@needs_models
+@pytest.mark.parametrize("name", ["cube_light", "cereal_box"])
+def test_realistic_views_see_the_arm_and_the_self_filter_removes_it(name):
+    """Whole-scene initial views of the robot scene (issue 13): table, object, pad and the arms
+    where the push starts, labelled by each ray's hit geom. The self-filter (the robot model
+    alone cast at the logged joints) removes the arm's pixels; segmentation then removes >= 95 %
+    of the table and keeps >= 95 % of the object, with little of the robot left (a small cube,
+    smaller than the gripper beside it, and a tall box)."""
+    import jax
+    import jax.numpy as jnp
+
+    from vtcm_jax.shape import segmentation as seg
+    from vtcm_jax.sim import objects, rollout, scene, views
+
+    spec = {s.name: s for s in objects.paper30()}[name]
+    rs = robots.RobotScene(spec)
+    pose0 = np.array([0.01, -0.01, 0.4])
+    c, d = dataset.boundary_push(spec, pose0, 2.0)
+    r = robots.push(rs, pose0, c, d, duration=0.2)
+    j0 = robots.joint_path(rs, r.qpos[:1])[0]
+    cams = cam_mod.initial_view_cameras(tuple(pose0[:2]))
+    true = robots.cast_views(rs, pose0, j0, cams)
+    lab = true.labels
+    assert (lab == scene.LABEL_ROBOT).sum() > 200  # the arm is in the views
+    assert (lab == scene.LABEL_OBJECT).sum() > 500  # (the pad is mostly hidden in the gripper)
+    # where no robot geom is in front, the object's pixels are the oracle caster's
+    q0 = r.qpos[:1].copy()
+    q0[0, rs.obj_q] = [pose0[0], pose0[1], 0.0, pose0[2]]  # at rest, as cast_views puts it
+    oracle = robots.depth_images(rs, q0, cams[1])[0]
+    obj1 = lab[1] == scene.LABEL_OBJECT
+    np.testing.assert_allclose(true.depth[1][obj1], oracle[obj1], atol=1e-6)
+    meas = views.measure(true, cams, key=jax.random.key(2))
+    filt = robots.self_filter(meas.depth, j0, cams)
+    robot = meas.labels == scene.LABEL_ROBOT
+    assert (filt[robot] == 0).all()  # every robot pixel is removed
+    obj = meas.labels == scene.LABEL_OBJECT
+    assert (filt[obj] > 0).mean() > 0.85  # it loses the mask's 1-px rim where the arm borders it
+    cb = rollout.stack_cameras(cams)
+    pts, valid = seg.fuse(cb, jnp.asarray(filt))
+    s = seg.segment(pts, valid, jax.random.key(3), cb, seg.segment_params())
+    keep = np.asarray(s.object)
+    flat = meas.labels.reshape(-1)
+    table_removed = 1 - keep[flat == scene.LABEL_TABLE].mean()
+    object_kept = keep[(flat == scene.LABEL_OBJECT) & (filt.reshape(-1) > 0)].mean()
+    assert table_removed >= 0.95 and object_kept >= 0.95, (table_removed, object_kept)
+    assert keep[flat == scene.LABEL_ROBOT].sum() == 0
+    assert keep[flat == scene.LABEL_OBJECT].sum() > 0.8 * keep.sum()
+    cloud = robots.realistic_cloud(meas.depth, j0, cams, jax.random.key(4), n_points=2000)
+    assert len(cloud) > 500

@@ -79,11 +79,11 @@ def register(subparsers) -> None:
     p.add_argument("--depth-noise", type=float, default=0.0, metavar="M",
                    help="std of Gaussian depth noise of the push images (and of the oracle "
                         "views), m (default 0)")
-    p.add_argument("--perception", default=None, choices=("realistic", "oracle"),
-                   help="realistic: log the raw whole-scene stereo views (ZED 2i model, pad "
-                        "parked where its approach starts) and their segmented cloud (the "
-                        "default of the MJX scene); oracle: the object's pixels only (the "
-                        "ablation; the default, and for now the only choice, with --robot)")
+    p.add_argument("--perception", default="realistic", choices=("realistic", "oracle"),
+                   help="realistic (default): log the raw whole-scene stereo views (ZED 2i "
+                        "model; the pad parked where its approach starts; with --robot the "
+                        "arms too, removed by a self-filter before segmentation) and their "
+                        "segmented cloud; oracle: the object's pixels only (the ablation)")
     p.add_argument("--robot", choices=("none", "ur5e-panda"), default="none",
                    help="none: the MJX finger-pad scene (default); ur5e-panda: robot arms "
                         "from robosuite's models")
@@ -115,11 +115,7 @@ def run(args) -> int:
     if robot == "ur5e-panda":
         robots.asset_dir()  # InputError with the install hint when the models are absent
 
-    perception = getattr(args, "perception", None) or (
-        "oracle" if robot == "ur5e-panda" else "realistic")
-    if robot == "ur5e-panda" and perception == "realistic":
-        raise InputError("--perception realistic: not available with --robot ur5e-panda yet "
-                         "(its views hold the arms); pass --perception oracle")
+    perception = getattr(args, "perception", None) or "realistic"
     specs = load_objects(args.objects)
     pushes = sample_pushes(specs, args.pushes, seed=args.seed)
     batch = min(args.batch, len(pushes))

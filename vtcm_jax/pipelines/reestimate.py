@@ -225,16 +225,23 @@ def build_inputs(
 def _check_log(it, path: str, warn: Callable[[str], None], key=None):
     """Check one read log for re-estimation; InputError names the file and the field. A
     realistic log's cloud is replaced by the segmentation of its raw views (``key``: the
-    segmentation's PRNG key, default ``PRNGKey(0)``)."""
+    segmentation's PRNG key, default ``PRNGKey(0)``), a robot log's after its self-filter
+    (:func:`vtcm_jax.sim.robots.realistic_cloud`)."""
+    robot = np.asarray(it.robot_joints).size > 0
+    if robot:
+        try:
+            robots.asset_dir()  # the robot models mask the arm (here and in build_inputs)
+        except InputError as e:
+            raise InputError(f"{path}: /steps/robot_joints: {e}") from None
     if it.perception == "realistic":
         cams = [it.cameras[n].to_camera() for n in ("view0", "view1", "view2")]
         key = jax.random.PRNGKey(0) if key is None else key
-        it = it._replace(cloud=object_cloud(cams, it.view_depth, key, n_points=CLOUD_POINTS))
-    if np.asarray(it.robot_joints).size:
-        try:
-            robots.asset_dir()  # the robot models mask the arm (build_inputs)
-        except InputError as e:
-            raise InputError(f"{path}: /steps/robot_joints: {e}") from None
+        if robot:  # the arms are in the views: the robot's self-filter first
+            cloud = robots.realistic_cloud(it.view_depth, it.robot_joints[0], cams, key,
+                                           n_points=CLOUD_POINTS)
+        else:
+            cloud = object_cloud(cams, it.view_depth, key, n_points=CLOUD_POINTS)
+        it = it._replace(cloud=cloud)
     name = f"{path}: /initial_views/cloud"
     validate_cloud(it.cloud, name=name)
     msg = unit_warning(it.cloud, name=name)

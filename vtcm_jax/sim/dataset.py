@@ -74,7 +74,9 @@ def run_pushes(specs, pushes: list[Push], *, key, duration=5.0, dt=rollout.DT, s
 
     ``robot``: ``"none"`` (the MJX finger-pad scene) or ``"ur5e-panda"``: the MJX robot push
     (:mod:`vtcm_jax.sim.robot_mjx`), images from each push's Panda camera, seeing the arm's
-    links near the camera unless ``arm_in_view`` is False; oracle views only.
+    links near the camera unless ``arm_in_view`` is False; its realistic initial views see the
+    arms where the push starts, removed by a self-filter before segmentation
+    (:func:`vtcm_jax.sim.robots.realistic_cloud`).
     ``skip``: ``(obj, k)`` of pushes already logged (a resumed run): a batch of only such pushes
     is not run, and they are not yielded from a batch that runs. Batch ``b`` always holds the
     same pushes and its noise comes from ``fold_in(key, b)``, so a resumed run logs what an
@@ -106,8 +108,6 @@ def run_pushes(specs, pushes: list[Push], *, key, duration=5.0, dt=rollout.DT, s
 
     if robot not in ("none", "ur5e-panda"):
         raise ValueError(f"unknown robot {robot!r}")
-    if robot != "none" and perception != "oracle":
-        raise ValueError("the robot scene has oracle views only")
     say("building the MJX scenes")
     if robot == "none":
         groups = rollout.group_objects(specs)
@@ -178,7 +178,18 @@ def run_pushes(specs, pushes: list[Push], *, key, duration=5.0, dt=rollout.DT, s
                     continue
                 spec = specs[p.obj]
                 oc_j = obs_cams[j]
-                if images and perception == "realistic":
+                joints = (np.zeros((0, 0), np.float32) if robot == "none" else
+                          res_np.qpos[j][:, np.concatenate([group.robot.ur_q, group.robot.pa_q])])
+                if images and perception == "realistic" and robot != "none":
+                    # the whole scene with the arms where the push starts, self-filtered
+                    k_m, k_s = jax.random.split(jax.random.fold_in(k_v, j))
+                    raw = views.measure(robots.cast_views(robots.scene_of(spec), p.pose0,
+                                                          joints[0], view_cams[j]),
+                                        view_cams[j], key=k_m)
+                    dep_j, img_j = raw.depth, imgs[j]
+                    cloud = robots.realistic_cloud(dep_j, joints[0], view_cams[j], k_s,
+                                                   n_points=n_points)
+                elif images and perception == "realistic":
                     k_m, k_s = jax.random.split(jax.random.fold_in(k_v, j))
                     pad = views.park_pusher(p.contact, p.direction, speed=speed)
                     raw = views.measure(views.cast_views(spec, p.pose0, pad, view_cams[j]),
@@ -206,9 +217,7 @@ def run_pushes(specs, pushes: list[Push], *, key, duration=5.0, dt=rollout.DT, s
                     pusher=res_np.pusher[j], pusher_radius=scene.PUSHER_RADIUS,
                     perception=perception if images else "oracle",
                     approach_forces=approach[j], simulator="mjx", robot=robot,
-                    robot_joints=(np.zeros((0, 0), np.float32) if robot == "none" else
-                                  res_np.qpos[j][:, np.concatenate([group.robot.ur_q,
-                                                                    group.robot.pa_q])]))
+                    robot_joints=joints)
                 yield p, inter
             if progress is not None:
                 progress(n)

@@ -38,9 +38,12 @@ Scene (built with ``mujoco.MjSpec``):
 
 Every robot geom (links and gripper; the visual-only meshes are dropped unless ``visual=True``,
 as no GL renderer uses them) has ``contype = conaffinity = 0`` and geom group ``GROUP_ROBOT`` =
-5: nothing of the robots collides. The initial views' rays (groups 0-2,
+5: nothing of the robots collides. Oracle initial views' rays (groups 0-2,
 :data:`vtcm_jax.sim.scene.RAY_GROUPS`) see the object, the table and the pad, as in the MJX
-scene; the push images' rays also see the robots (:data:`ARM_RAY_GROUPS`), so the gripper and
+scene; realistic initial views (:func:`cast_views`) and the push images' rays also see the
+robots (:data:`ARM_RAY_GROUPS`). Before segmentation the robots' own pixels are removed from the
+initial views by ray casting the robot model alone at the logged joints (:func:`self_filter`,
+as a robot's self-filter does). In the push images the gripper and
 wrist above the pad hide part of the object (a quarter to two thirds of its pixels in the
 pushes tried), and each log holds the joint path (``robot_joints``) from which
 :func:`arm_masks` masks them out of the likelihood. The pad is the only robot geom that
@@ -93,7 +96,7 @@ from vtcm_jax.errors import InputError
 from vtcm_jax.geometry import camera as cam_mod
 from vtcm_jax.geometry.rotations import yaw_quat
 from vtcm_jax.io.logs import CAMERA_NAMES, CameraRecord, Interaction
-from vtcm_jax.sim import rollout, scene, sensors
+from vtcm_jax.sim import rollout, scene, sensors, views
 from vtcm_jax.sim.objects import ObjectSpec, box
 
 ROBOT_CHOICES = ("none", "ur5e-panda")
@@ -530,8 +533,55 @@ def arm_masks(joints, cam, *, margin_px: int = ARM_MARGIN_PX) -> np.ndarray:
     return ndimage.binary_dilation(geoms >= 0, structure=square)
 
 
+def scene_labels(rs: RobotScene) -> np.ndarray:
+    """:func:`vtcm_jax.sim.scene.geom_labels` of the robot scene: object, table, the pad
+    ``LABEL_PUSHER`` and every other robot geom ``LABEL_ROBOT``."""
+    lab = scene.geom_labels(rs.model)
+    lab[1:][rs.model.geom_group == GROUP_ROBOT] = scene.LABEL_ROBOT
+    lab[1 + rs.pad_geom] = scene.LABEL_PUSHER
+    return lab
+
+
+def cast_views(rs: RobotScene, pose0, joints, cams, *, mode: str = "scene") -> views.Views:
+    """Whole-scene depth and labels of the views ``cams`` (a list of Cameras of one size) with
+    the object at ``pose0 = (x, y, theta)`` resting on the table and the robots at ``joints
+    [13]`` (rad, :func:`joint_path` order): table, object, the pad and the arms wherever the
+    rays meet them first (:func:`vtcm_jax.sim.views.cast_scene`)."""
+    joints = np.asarray(joints, np.float64)
+    q = rs.model.qpos0.copy()
+    q[rs.obj_q] = [pose0[0], pose0[1], 0.0, pose0[2]]
+    q[rs.ur_q], q[rs.pa_q] = joints[:len(rs.ur_q)], joints[len(rs.ur_q):]
+    return views.cast_scene(rs.model, mujoco.MjData(rs.model), q, cams, scene_labels(rs),
+                            ARM_RAY_GROUPS, mode=mode)
+
+
+def self_filter(depth, joints, cams, *, margin_px: int = ARM_MARGIN_PX) -> np.ndarray:
+    """Depth views ``[V, H, W]`` (m) with the robots' pixels set to 0 (no return): the robot
+    model alone ray cast at ``joints [13]`` (rad) through each of ``cams`` (:func:`arm_masks`),
+    as a robot's self-filter removes its own body from its depth images before segmentation."""
+    depth = np.array(depth, np.float32)
+    joints = np.asarray(joints, np.float64)[None]
+    for v, cam in enumerate(cams):  # three views
+        depth[v][arm_masks(joints, cam, margin_px=margin_px)[0]] = 0.0
+    return depth
+
+
+def realistic_cloud(depth, joints, cams, key, *, n_points: int) -> np.ndarray:
+    """The object's cloud of raw robot-scene views ``depth [V, H, W]``: self-filtered at the
+    robots' ``joints [13]`` (:func:`self_filter`), then segmented
+    (:func:`vtcm_jax.shape.segmentation.object_cloud`)."""
+    from vtcm_jax.shape.segmentation import object_cloud
+
+    return object_cloud(cams, self_filter(depth, joints, cams), key, n_points=n_points)
+
+
 _SCENES: dict = {}  # the last few compiled scenes, by object spec
 _MASK_OBJECT = box("mask", (0.01, 0.01, 0.01), 0.1)  # arm_masks' scene: the object is not seen
+
+
+def scene_of(obj: ObjectSpec) -> RobotScene:
+    """The compiled CPU robot scene of ``obj`` (cached: the last few objects)."""
+    return _scene_cached(obj, scene.MU_R, False)
 
 
 def _scene_cached(obj: ObjectSpec, mu_r: float, visual: bool) -> RobotScene:
@@ -552,13 +602,15 @@ def run_pushes(specs, pushes, *, key, duration=5.0, dt=rollout.DT, speed=0.025,
     Interaction)`` one push at a time (CPU MuJoCo, no batches; a ``batch`` keyword is
     accepted and ignored). One scene is compiled per object. ``key`` drives the sensor noise and
     the cloud subsampling. ``force_sensor``: as in the MJX runner (approach window logged,
-    readings untared). ``perception``: only ``"oracle"`` here (the robot's whole-scene views,
-    arms included, are not modelled yet); ``"realistic"`` raises InputError. ``arm_in_view``
+    readings untared). ``perception``: ``"oracle"`` (the object's pixels only) or
+    ``"realistic"``: the whole scene, arms included, at the push's first state
+    (:func:`cast_views`), read by the ZED 2i stereo model and logged raw; the cloud is their
+    :func:`realistic_cloud` (self-filtered, segmented). ``arm_in_view``
     (default): the push images see the arm, which hides part of the object; each log holds the
     joint path (``robot_joints``) from which :func:`arm_masks` masks those pixels. False: the
     arm is invisible to the camera (the ablation)."""
-    if perception != "oracle":
-        raise InputError("perception: only 'oracle' views are available in the robot scene")
+    if perception not in ("oracle", "realistic"):
+        raise InputError(f"perception: must be 'oracle' or 'realistic', got {perception!r}")
     asset_dir()  # fail early, with the install hint
     for p in pushes:
         spec = specs[p.obj]
@@ -574,7 +626,7 @@ def run_pushes(specs, pushes, *, key, duration=5.0, dt=rollout.DT, speed=0.025,
         elif sigma_force > 0:
             forces = forces + sigma_force * np.asarray(jax.random.normal(k_f, forces.shape))
         obs = r.camera
-        views = cam_mod.initial_view_cameras(tuple(float(v) for v in p.pose0[:2]))
+        view_cams = cam_mod.initial_view_cameras(tuple(float(v) for v in p.pose0[:2]))
         T = len(forces)
         if images:
             Z = jnp.asarray(depth_images(rs, r.qpos[1:], obs, arm=arm_in_view))
@@ -583,14 +635,21 @@ def run_pushes(specs, pushes, *, key, duration=5.0, dt=rollout.DT, speed=0.025,
                 noise = sigma_depth / (obs.z_far - obs.z_near) * jax.random.normal(k_i, img.shape)
                 img = jnp.where(img > 0, jnp.clip(img - noise, 0.0, 1.0), 0.0)
             img = np.asarray(img, np.float32)
-            depth = np.concatenate([depth_images(rs, r.qpos[:1], c) for c in views])
-            cloud = rollout.views_to_cloud(depth, views, n_points=n_points, key=k_v,
-                                           sigma_depth=sigma_depth)
+            if perception == "realistic":
+                k_m, k_s = jax.random.split(k_v)
+                j0 = joint_path(rs, r.qpos[:1])[0]
+                depth = views.measure(cast_views(rs, p.pose0, j0, view_cams), view_cams,
+                                          key=k_m).depth
+                cloud = realistic_cloud(depth, j0, view_cams, k_s, n_points=n_points)
+            else:
+                depth = np.concatenate([depth_images(rs, r.qpos[:1], c) for c in view_cams])
+                cloud = rollout.views_to_cloud(depth, view_cams, n_points=n_points, key=k_v,
+                                               sigma_depth=sigma_depth)
         else:
             img = np.zeros((T, obs.height, obs.width), np.float32)
-            depth = np.zeros((3, views[0].height, views[0].width), np.float32)
+            depth = np.zeros((3, view_cams[0].height, view_cams[0].width), np.float32)
             cloud = np.zeros((0, 3), np.float32)
-        cams = dict(zip(CAMERA_NAMES, [CameraRecord.from_camera(c) for c in (*views, obs)],
+        cams = dict(zip(CAMERA_NAMES, [CameraRecord.from_camera(c) for c in (*view_cams, obs)],
                         strict=True))
         inter = Interaction(
             name=spec.name, mass=spec.mass, friction=spec.friction, mu_r=rs.mu_r,
@@ -602,6 +661,7 @@ def run_pushes(specs, pushes, *, key, duration=5.0, dt=rollout.DT, speed=0.025,
             time=((np.arange(T) + 1) * dt).astype(np.float32),
             pusher=r.pusher.astype(np.float32), pusher_radius=scene.PUSHER_RADIUS,
             approach_forces=approach, simulator="mujoco", robot="ur5e-panda",
+            perception=perception if images else "oracle",
             robot_joints=joint_path(rs, r.qpos))
         yield p, inter
         if progress is not None:

@@ -414,7 +414,7 @@ def build_model(spec: ObjectSpec, **kw):
 # ----------------------------------------------------------------------------- ray labels
 # What a camera ray's first hit is (whole-scene views, vtcm_jax.sim.views); flying pixels of the
 # stereo model are labelled by vtcm_jax.sim.views as LABEL_FLYING.
-LABEL_NONE, LABEL_OBJECT, LABEL_TABLE, LABEL_PUSHER, LABEL_FLYING = 0, 1, 2, 3, 4
+LABEL_NONE, LABEL_OBJECT, LABEL_TABLE, LABEL_PUSHER, LABEL_FLYING, LABEL_ROBOT = 0, 1, 2, 3, 4, 5
 
 
 def geom_labels(m) -> np.ndarray:

@@ -56,30 +56,40 @@ def cast_views(spec: ObjectSpec, pose0, pusher_xy, cams, *, mode: str = "scene",
     ``model``: an optional ``(MjModel, MjData)`` of ``scene.build_model(spec)`` to reuse."""
     import mujoco
 
-    if mode not in ("scene", "oracle"):
-        raise ValueError(f"unknown view mode {mode!r}")
     m, d = model if model is not None else (lambda m: (m, mujoco.MjData(m)))(
         scene.build_model(spec))
-    lab = scene.geom_labels(m)
     p = np.asarray(pose0, np.float64)
     q = np.asarray(pusher_xy, np.float64)
-    d.qpos[:] = [p[0], p[1], 0.0, p[2], q[0], q[1], 0.0]
+    return cast_scene(m, d, [p[0], p[1], 0.0, p[2], q[0], q[1], 0.0], cams,
+                      scene.geom_labels(m), scene.RAY_GROUPS, mode=mode)
+
+
+def cast_scene(m, d, qpos, cams, labels, groups, *, mode: str = "scene") -> Views:
+    """Depth and labels of the views ``cams`` of compiled scene ``m`` (data ``d``) at ``qpos``:
+    every ray's first hit among geom ``groups`` (6 flags), labelled by ``labels [ngeom + 1]``
+    (:func:`vtcm_jax.sim.scene.geom_labels`; ``LABEL_NONE`` geoms count as no return);
+    ``mode="oracle"`` keeps the object's hits only."""
+    import mujoco
+
+    if mode not in ("scene", "oracle"):
+        raise ValueError(f"unknown view mode {mode!r}")
+    d.qpos[:] = qpos
     mujoco.mj_kinematics(m, d)
-    groups = np.asarray(scene.RAY_GROUPS, np.uint8)
-    depth, labels = [], []
+    groups = np.asarray(groups, np.uint8)
+    depth, labs = [], []
     for cam in cams:  # three views, one C call each
         origin, rays, zs = _rays(cam)
         n = len(rays)
         gid, dist = np.zeros(n, np.int32), np.zeros(n, np.float64)
         mujoco.mj_multiRay(m, d, origin, rays.reshape(-1), groups, 1, -1, gid, dist, None, n,
                            1e3)
-        li = lab[gid + 1]
+        li = labels[gid + 1]
         hit = (dist > 0) & (li != scene.LABEL_NONE)
         if mode == "oracle":
             hit &= li == scene.LABEL_OBJECT
         depth.append(np.where(hit, dist * zs, 0.0).reshape(cam.height, cam.width))
-        labels.append(np.where(hit, li, scene.LABEL_NONE).reshape(cam.height, cam.width))
-    return Views(np.stack(depth).astype(np.float32), np.stack(labels).astype(np.int8))
+        labs.append(np.where(hit, li, scene.LABEL_NONE).reshape(cam.height, cam.width))
+    return Views(np.stack(depth).astype(np.float32), np.stack(labs).astype(np.int8))
 
 
 @jax.jit
