@@ -5,14 +5,15 @@ One seeded push per object (vtcm_jax.sim.dataset.sample_pushes, 5 s at 25 mm/s),
   * MJX robot (float32, MJX's Newton budget, the shared contact geometry, torsion support);
   * CPU MuJoCo robot (vtcm_jax.sim.robots.push: float64, true shape, support spheres, the
     same controller), the reference for the physics;
-  * `vtcm simulate` logs of the MJX robot and of the MJX free pusher (oracle views, FT 300-S
-    model), each re-estimated by `vtcm estimate`.
+  * `vtcm simulate` logs of the MJX robot and of the MJX free pusher (``--perception``:
+    realistic whole-scene views by default, the robot's arms removed by its self-filter, or
+    oracle; FT 300-S model), each re-estimated by `vtcm estimate`.
 Reported: final position difference MJX - CPU robot (mm) and the relative difference of the
 mean sliding force (t >= 1 s) per push, with their medians (targets <= 2 mm, <= 5 %); the
 median mass error of `vtcm estimate` on the MJX robot logs (target <= 5 %) and the median
 relative difference between the robot's and the free pusher's final mass estimates (<= 3 %).
 
-    python benchmarks/validate_robot.py [--seed 11] [--quick]
+    python benchmarks/validate_robot.py [--seed 11] [--quick] [--perception oracle]
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seed", type=int, default=11, help="push seed (default 11)")
     ap.add_argument("--quick", action="store_true", help="2 objects, 2 s pushes")
+    ap.add_argument("--perception", choices=("realistic", "oracle"), default="realistic")
     a = ap.parse_args(argv)
 
     import jax
@@ -53,7 +55,7 @@ def main(argv=None):
     duration = 2.0 if a.quick else 5.0
     bench = Bench("validate_robot")
     common = ["--objects", spec_arg, "--pushes", "1", "--seed", str(a.seed), "--duration",
-              str(duration), "--perception", "oracle"]
+              str(duration), "--perception", a.perception]
     est = {}
     for scene_name, extra in (("robot", ["--robot", "ur5e-panda"]), ("free", [])):
         logs = os.path.join(work, scene_name)
@@ -94,6 +96,7 @@ def main(argv=None):
     med = lambda k: float(np.median(np.abs([r[k] for r in rows])))
     bench.record(
         summary=True, seed=a.seed, objects=len(rows), duration_s=duration,
+        perception=a.perception,
         median_position_diff_mm=med("position_diff_mm"),
         median_force_rel_diff=med("force_rel_diff"),
         median_mass_err_robot=med("mass_rel_err_robot"),

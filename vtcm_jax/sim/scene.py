@@ -413,7 +413,8 @@ def build_model(spec: ObjectSpec, **kw):
 
 # ----------------------------------------------------------------------------- ray labels
 # What a camera ray's first hit is (whole-scene views, vtcm_jax.sim.views); flying pixels of the
-# stereo model are labelled by vtcm_jax.sim.views as LABEL_FLYING.
+# stereo model are labelled by vtcm_jax.sim.views as LABEL_FLYING, the arms of the robot variant
+# LABEL_ROBOT (vtcm_jax.sim.robots.scene_labels).
 LABEL_NONE, LABEL_OBJECT, LABEL_TABLE, LABEL_PUSHER, LABEL_FLYING, LABEL_ROBOT = 0, 1, 2, 3, 4, 5
 
 
