@@ -45,7 +45,9 @@ and images every 0.1 s. Objects of one type share a compiled program; the first 
 type compiles (minutes on a CPU).
 
 --robot ur5e-panda: the same pushes by a UR5e with a Robotiq 2F-85 gripper (Cartesian
-controller, finger pad contact force) and a Panda holding the observation camera. --engine mjx
+controller, finger pad contact force) and a Panda holding the observation camera; realistic
+initial views then see the arms too, and the robot's self-filter (its model ray cast at the
+logged joints) removes them before the segmentation. --engine mjx
 (default): one batched MJX program, controller and images on the device
 (vtcm_jax.sim.robot_mjx; the first batch compiles, minutes on a CPU); --engine mujoco: CPU
 MuJoCo, one push at a time (nothing to compile, vtcm_jax.sim.robots). Needs the robot models of
