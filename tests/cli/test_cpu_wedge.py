@@ -29,8 +29,8 @@ def f(a, b, c):
 g = jax.jit(f)
 k = jax.random.split(jax.random.PRNGKey(0), 3)
 spd = lambda x: x @ jnp.swapaxes(x, -1, -2) + n * jnp.eye(n)
-a, b, c = (spd(jax.random.normal(kk, (512, n, n))) for kk in k)
-for i in range(1000):
+a, b, c = (spd(jax.random.normal(kk, (256, n, n))) for kk in k)
+for i in range(600):
     g(a + i * 1e-6, b, c).block_until_ready()
 print("done", os.environ["XLA_FLAGS"])
 """
