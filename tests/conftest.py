@@ -8,10 +8,12 @@ from __future__ import annotations
 
 import os
 
-os.environ.setdefault(
-    "XLA_FLAGS",
-    "--xla_cpu_multi_thread_eigen=true --xla_cpu_enable_concurrency_optimized_scheduler=false")
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=true")
 os.environ.setdefault("MUJOCO_GL", "disable")
+
+from vtcm_jax.util.cpu_flags import avoid_cpu_wedge  # noqa: E402
+
+avoid_cpu_wedge()  # before any test computes (import vtcm_jax does the same)
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402

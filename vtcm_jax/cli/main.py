@@ -25,7 +25,6 @@ import sys
 
 from vtcm_jax.errors import InputError
 from vtcm_jax.util import compile_cache as cache
-from vtcm_jax.util.cpu_flags import NO_WEDGE_FLAG as NO_WEDGE_FLAG
 from vtcm_jax.util.cpu_flags import avoid_cpu_wedge
 from vtcm_jax.version import __version__
 

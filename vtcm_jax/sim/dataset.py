@@ -180,22 +180,19 @@ def run_pushes(specs, pushes: list[Push], *, key, duration=5.0, dt=rollout.DT, s
                 oc_j = obs_cams[j]
                 joints = (np.zeros((0, 0), np.float32) if robot == "none" else
                           res_np.qpos[j][:, np.concatenate([group.robot.ur_q, group.robot.pa_q])])
-                if images and perception == "realistic" and robot != "none":
-                    # the whole scene with the arms where the push starts, self-filtered
+                if images and perception == "realistic":
                     k_m, k_s = jax.random.split(jax.random.fold_in(k_v, j))
-                    raw = views.measure(robots.cast_views(robots.scene_of(spec), p.pose0,
-                                                          joints[0], view_cams[j]),
-                                        view_cams[j], key=k_m)
-                    dep_j, img_j = raw.depth, imgs[j]
-                    cloud = robots.realistic_cloud(dep_j, joints[0], view_cams[j], k_s,
-                                                   n_points=n_points)
-                elif images and perception == "realistic":
-                    k_m, k_s = jax.random.split(jax.random.fold_in(k_v, j))
-                    pad = views.park_pusher(p.contact, p.direction, speed=speed)
-                    raw = views.measure(views.cast_views(spec, p.pose0, pad, view_cams[j]),
-                                        view_cams[j], key=k_m)
-                    dep_j, img_j = raw.depth, imgs[j]
-                    cloud = object_cloud(view_cams[j], dep_j, k_s, n_points=n_points)
+                    if robot == "none":  # the pad parked where its approach starts
+                        pad = views.park_pusher(p.contact, p.direction, speed=speed)
+                        true = views.cast_views(spec, p.pose0, pad, view_cams[j])
+                    else:  # the arms where the push starts
+                        true = robots.cast_views(robots.scene_of(spec), p.pose0, joints[0],
+                                                 view_cams[j])
+                    dep_j, img_j = views.measure(true, view_cams[j], key=k_m).depth, imgs[j]
+                    cloud = (object_cloud(view_cams[j], dep_j, k_s, n_points=n_points)
+                             if robot == "none" else  # the robot's self-filter first
+                             robots.realistic_cloud(dep_j, joints[0], view_cams[j], k_s,
+                                                    n_points=n_points))
                 elif images:
                     cloud = rollout.views_to_cloud(depth[j], view_cams[j], n_points=n_points,
                                                    key=jax.random.fold_in(k_v, j),
