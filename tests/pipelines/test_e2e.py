@@ -7,12 +7,18 @@ from __future__ import annotations
 import json
 import os
 
+import jax
 import numpy as np
 import pytest
 
+from vtcm_jax import cmgp
+from vtcm_jax import filter as F
 from vtcm_jax.cli import main
 from vtcm_jax.io.logs import read_interaction
+from vtcm_jax.pipelines import demo as X
+from vtcm_jax.pipelines import sequential as Q
 from vtcm_jax.sim import sensors
+from vtcm_jax.sim.sets import load_objects
 
 SPEC = {"objects": [
     {"name": "box_a", "shape": {"type": "box", "half_extents": [0.04, 0.03, 0.025]}, "mass": 0.3},
@@ -107,3 +113,87 @@ def test_simulate_then_estimate_with_the_demo_prior(demo, capsys):
     assert main(["estimate", str(logs / files[0]), "--out", str(res), "--prior", "cm", "--gp",
                  str(out / "cmgp.json"), "--sigma-points", "32"]) == 0
     assert json.loads(res.read_text()) == doc
+
+
+# ----------------------------------------------------------------------------- several pushes
+STOP = 0.05
+
+
+@pytest.fixture(scope="module")
+def seq_demo(demo):
+    d, _ = demo
+    out = d / "seq"
+    rc = main(["demo", "--objects", str(d / "three.json"), "--out", str(out), "--sigma-points",
+               "32", "--seed", "1", "--max-pushes", "2", "--stop-std", str(STOP),
+               "--push-choice", "info"])
+    assert rc == 0
+    return json.loads((out / "summary.json").read_text())
+
+
+def test_demo_default_is_one_push_of_5_s(demo):
+    _, out = demo
+    for o in json.loads((out / "summary.json").read_text())["objects"]:
+        assert o["pushes"] == o["pushes_flat"] == 1
+        assert o["robot_time_s"] == pytest.approx(5.0 + sensors.APPROACH_S)
+
+
+def test_demo_pushes_again_until_sure(seq_demo):
+    doc = seq_demo
+    assert len(doc["mass_mse_cm"]) == 2 * 20 + 1  # two 2 s pushes at 0.1 s, held after a stop
+    for o in doc["objects"]:
+        for arm in ("", "_flat"):
+            p, t = o["pushes" + arm], o["robot_time_s" + arm]
+            assert p in (1, 2)
+            # approach and contact per push, repositioning before the second
+            contact = t - p * sensors.APPROACH_S - (p - 1) * Q.REPOSITION_S
+            assert (p - 1) * Q.SEGMENT_S < contact + 1e-6 <= p * Q.SEGMENT_S + 1e-6
+        rel = o["final_std_cm"] / o["final_mass_cm"]
+        # stopped by the rule, or ran out of pushes unsure
+        assert rel <= STOP + 1e-6 or (o["pushes"] == 2 and o["robot_time_s"] == pytest.approx(
+            2 * (Q.SEGMENT_S + sensors.APPROACH_S) + Q.REPOSITION_S))
+        assert abs(o["final_mass_cm"] - o["gt_mass"]) < 0.25 * o["gt_mass"]
+    # the loop's prior and learn step compiled once for all objects
+    assert Q._learn._cache_size() == 1 and Q._prior._cache_size() == 1
+
+
+@pytest.fixture(scope="module")
+def rounds(demo, seq_demo):
+    """Rounds of the library call, with the demo's shapes (its compiled programs)."""
+    d, _ = demo
+    specs = load_objects(str(d / "three.json"))
+    seen = X.look(specs, seed=3)
+    n = len(specs)
+    kw = dict(key=jax.random.PRNGKey(5), params=F.default_params(),
+              options=F.FilterOptions(n_sigma=32), push_choice="info")
+    prior = (np.full(n, cmgp.PRIOR_MEAN), np.full(n, cmgp.PRIOR_VAR))
+    full = Q.run_rounds(specs, seen, *prior, rounds=2, **kw)
+    sure = Q.run_rounds(specs, seen, *prior, rounds=2, stop_std=0.99, **kw)
+    return specs, seen, full, sure
+
+
+def test_each_push_continues_from_the_last(rounds):
+    specs, seen, r, _ = rounds
+    assert r.mass_mean.shape == (3, 2, 21) and r.true_pose.shape == (3, 2, 21, 3)
+    # the filter continues its posterior, the scene the object's pose where the push left it
+    np.testing.assert_array_equal(r.mass_mean[:, 1, 0], r.mass_mean[:, 0, -1])
+    np.testing.assert_array_equal(r.mass_var[:, 1, 0], r.mass_var[:, 0, -1])
+    # (up to the tens of micrometres the contact solver lets a body settle by in one step)
+    np.testing.assert_allclose(r.true_pose[:, 1, 0], r.true_pose[:, 0, -1], atol=1e-4)
+    np.testing.assert_allclose(r.true_pose[:, 0, 0], seen.true_pose0, atol=1e-4)
+    moved = np.linalg.norm(r.true_pose[:, 0, -1, :2] - r.true_pose[:, 0, 0, :2], axis=1)
+    assert (moved > 0.02).all()  # 2 s at 25 mm/s pushes every object on
+    # the second push is chosen at the tracked pose (within 1 cm), from a surer mass belief
+    err = np.linalg.norm(r.est_pose[:, 1, :2] - r.true_pose[:, 0, -1, :2], axis=1)
+    assert (err < 0.01).all()
+    assert (r.information[:, 1] < r.information[:, 0]).all()
+    assert (r.mass_var[:, -1, -1] < r.mass_var[:, 0, 0] / 10).all()
+    gt = np.array([s.mass for s in specs])
+    assert (np.abs(r.mass_mean[:, -1, -1] - gt) < 0.25 * gt).all()
+
+
+def test_rounds_end_once_every_object_is_sure(rounds):
+    _, _, full, sure = rounds
+    assert sure.mass_mean.shape[1] == 1  # a loose threshold: all stop in the first push
+    np.testing.assert_array_equal(sure.mass_mean[:, 0], full.mass_mean[:, 0])
+    seq = Q.stop(sure, 0.99)
+    assert seq.stopped.all() and (seq.pushes == 1).all()

@@ -12,14 +12,18 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
+from vtcm_jax import cmgp
 from vtcm_jax import filter as F
 from vtcm_jax.cli.common import add_command
 from vtcm_jax.errors import InputError, check_seed
 from vtcm_jax.io.files import check_output_dir, write_json_atomic
 from vtcm_jax.io.priors import save_gp_dataset
 from vtcm_jax.loop import surprise as S
+from vtcm_jax.loop.lifelong import LoopConfig
 from vtcm_jax.pipelines import demo as X
 from vtcm_jax.pipelines import report
+from vtcm_jax.pipelines import sequential as Q
+from vtcm_jax.sim import sensors
 from vtcm_jax.sim.sets import load_objects
 from vtcm_jax.util.padding import capacity
 
@@ -43,7 +47,9 @@ objects at every step], mse_early_* [their mean over the first 1 s], gp_calibrat
 calibrated], gp_calibration_z2_true [the same with the true mass], gp_mse_surprise, gp_mse_all
 [one per interaction], data_used_fraction, seconds), cmgp.json (the surprise GP's dataset, used
 by `vtcm estimate --prior cm`), and fig5_mass_mse.png, fig6_cmgp.png (6a-c),
-fig7_cmgp_scale.png.
+fig7_cmgp_scale.png. Per object also robot_time_s and pushes (the CM arm; _flat: the flat arm):
+the robot time of its pushes in s (each push's 0.3 s approach and contact, 2 s of repositioning
+before every push after the first) and their count.
 --orders K also runs K random object orders as one batched computation and reports the spread
 of the CM-GP MSE after 15 interactions and of the data used (the paper's open question).
 Units: m, kg, N, s.
@@ -98,7 +104,15 @@ def register(subparsers) -> None:
     p.add_argument("--push-choice", default="stable", choices=X.PUSH_CHOICES,
                    help="stable: one of the 4 most stable boundary pushes at random (default); "
                         "info: of the 16 most stable, the one whose 5 s of forces are expected to "
-                        "tell most about the mass (nats, closed form over the pose belief)")
+                        "tell most about the mass (nats, closed form over the pose belief), "
+                        "from the belief before each push")
+    p.add_argument("--max-pushes", type=int, default=1, metavar="P",
+                   help="most pushes per object (default 1: one 5 s push, as the paper); with "
+                        "P > 1 each push lasts 2 s and is chosen from the belief left by the "
+                        "last, the object where that push left it")
+    p.add_argument("--stop-std", type=float, default=None, metavar="S",
+                   help="stop pushing an object once its mass posterior's relative std "
+                        "sigma/mu is <= S (a fraction, e.g. 0.03; default: never stop early)")
     p.set_defaults(func=run)
 
 
@@ -114,24 +128,24 @@ def run(args) -> int:
         raise InputError(f"--alpha: must be a finite number, got {args.alpha}")
     if not args.force_noise >= 0:
         raise InputError("--force-noise: must be >= 0")
+    if args.max_pushes < 1:
+        raise InputError("--max-pushes: must be >= 1")
+    if args.stop_std is not None and not 0 < args.stop_std < 1:
+        raise InputError(f"--stop-std: must be a fraction in (0, 1), got {args.stop_std}")
     check_output_dir(args.out, "--out")
 
     specs = load_objects(args.objects)
     if len(specs) < 2:
         raise InputError("--objects: the loop needs at least 2 objects")
+    sequential = args.max_pushes > 1 or args.stop_std is not None
+    if sequential and args.orders:
+        raise InputError("--orders: not with --max-pushes > 1 or --stop-std (the pushes of a "
+                         "sequence depend on the order's priors)")
     os.makedirs(args.out, exist_ok=True)
     t0 = time.time()
-
-
     n = len(specs)
     cap = capacity(n, minimum=8)
     say = lambda msg: tqdm.write(msg, file=sys.stderr)
-    with tqdm(total=n, desc="look, fit, push (MJX)", unit="obj", file=sys.stderr) as bar:
-        prep = X.prepare(specs, seed=args.seed, sigma_force=args.force_noise,
-                         perception=args.perception, force_sensor=args.force_sensor,
-                         push_choice=args.push_choice, progress=bar.update)
-    say(f"scene done in {time.time() - t0:.0f} s")
-
     params = F.default_params()
     opts = F.FilterOptions(n_sigma=args.sigma_points, mass_update=args.mass_update)
     form = args.surprise or S.FORM
@@ -140,20 +154,12 @@ def run(args) -> int:
     key = jax.random.PRNGKey(args.seed)
     # the same filter key for both arms: common random numbers (pipelines.demo.run_loop)
     k_filter, k_orders = jax.random.split(key)
-    gt = np.asarray(prep.data.gt_mass, np.float64)
-    with tqdm(total=3, desc="filter + lifelong CM-GP", unit="stage", file=sys.stderr) as bar:
-        flat = X.flat_baseline(prep.data, k_filter, params, options=opts)
-        jax.block_until_ready(flat)
-        bar.update()
-        # what a user who knew the set's mass distribution would use (evaluation baseline)
-        set_arm = X.constant_baseline(prep.data, k_filter, params, gt.mean(), gt.var(),
-                                      options=opts)
-        jax.block_until_ready(set_arm)
-        bar.update()
-        hist, gp_s, gp_all = X.run_loop(prep.data, jnp.arange(n), k_filter, params,
-                                        alpha=alpha, **loop_kw)
-        jax.block_until_ready(hist)
-        bar.update()
+    gt = np.asarray([s.mass for s in specs], np.float64)
+    if sequential:
+        arms = _sequences(args, specs, k_filter, params, alpha, loop_kw, say, t0)
+    else:
+        arms = _single_push(args, specs, k_filter, params, alpha, loop_kw, say, t0)
+    prep, hist, gp_s, gp_all, flat_m, flat_v, set_m, dt, robot = arms
     spread = None
     if args.orders:
         rng = np.random.default_rng(args.seed)
@@ -165,19 +171,9 @@ def run(args) -> int:
             bar.update()
         spread = report.order_spread(hk)
     seconds = time.time() - t0
-    doc = report.summary(
-        prep.names,
-        prep.data.gt_mass,
-        hist,
-        flat.means[:, :, 3],
-        flat.covs[:, :, 3, 3],
-        prep.dt,
-        seconds,
-        orders=spread,
-        set_means=set_arm.means[:, :, 3],
-        alpha=alpha,
-        form=form,
-    )
+    names = [sp.name for sp in specs]
+    doc = report.summary(names, gt, hist, flat_m, flat_v, dt, seconds, orders=spread,
+                         set_means=set_m, alpha=alpha, form=form, robot=robot)
     write_json_atomic(os.path.join(args.out, "summary.json"), doc)
     keep = np.asarray(gp_s.mask)
     save_gp_dataset(
@@ -186,9 +182,7 @@ def run(args) -> int:
         np.asarray(gp_s.y)[keep],
         extra={"note": "surprise CM-GP dataset from vtcm demo"},
     )
-    figs = report.figures(
-        args.out, prep.data.gt_mass, hist, flat.means[:, :, 3], prep.dt, gp_s, gp_all
-    )
+    figs = report.figures(args.out, gt, hist, flat_m, dt, gp_s, gp_all)
     print(
         f"{n} objects in {seconds:.0f} s -> {args.out}/summary.json, "
         + ", ".join(os.path.basename(f) for f in figs)
@@ -219,3 +213,64 @@ def run(args) -> int:
             f"{100 * spread['data_used_fraction']['std']:.0f} %"
         )
     return 0
+
+
+def _single_push(args, specs, k_filter, params, alpha, loop_kw, say, t0):
+    """One push per object (the paper's): every push simulated first, then the loop as one
+    compiled scan and the constant-prior arms as batches."""
+    n = len(specs)
+    with tqdm(total=n, desc="look, fit, push (MJX)", unit="obj", file=sys.stderr) as bar:
+        prep = X.prepare(specs, seed=args.seed, sigma_force=args.force_noise,
+                         perception=args.perception, force_sensor=args.force_sensor,
+                         push_choice=args.push_choice, progress=bar.update)
+    say(f"scene done in {time.time() - t0:.0f} s")
+    gt = np.asarray(prep.data.gt_mass, np.float64)
+    opts = loop_kw["options"]
+    with tqdm(total=3, desc="filter + lifelong CM-GP", unit="stage", file=sys.stderr) as bar:
+        flat = X.flat_baseline(prep.data, k_filter, params, options=opts)
+        jax.block_until_ready(flat)
+        bar.update()
+        # what a user who knew the set's mass distribution would use (evaluation baseline)
+        set_arm = X.constant_baseline(prep.data, k_filter, params, gt.mean(), gt.var(),
+                                      options=opts)
+        jax.block_until_ready(set_arm)
+        bar.update()
+        hist, gp_s, gp_all = X.run_loop(prep.data, jnp.arange(n), k_filter, params,
+                                        alpha=alpha, **loop_kw)
+        jax.block_until_ready(hist)
+        bar.update()
+    approach = (sensors.approach_steps(prep.dt) * prep.dt if args.force_sensor == "ft300"
+                else 0.0)
+    one = (np.full(n, approach + X.PUSH_S), np.ones(n, int))
+    return (prep, hist, gp_s, gp_all, flat.means[:, :, 3], flat.covs[:, :, 3, 3],
+            set_arm.means[:, :, 3], prep.dt, dict(cm=one, flat=one))
+
+
+def _sequences(args, specs, k_filter, params, alpha, loop_kw, say, t0):
+    """Pushes chosen from the belief, object by object in the loop (its priors come from the
+    GP so far) and batched over objects for the constant-prior arms
+    (:mod:`vtcm_jax.pipelines.sequential`)."""
+    n = len(specs)
+    gt = np.asarray([s.mass for s in specs], np.float64)
+    seen = X.look(specs, seed=args.seed, perception=args.perception)
+    say(f"views and shape fits done in {time.time() - t0:.0f} s")
+    kw = dict(params=params, max_pushes=args.max_pushes, stop_std=args.stop_std,
+              push_choice=args.push_choice, sigma_force=args.force_noise,
+              force_sensor=args.force_sensor)
+    const = lambda m, v: Q.run_sequences(specs, seen, np.full(n, m), np.full(n, v),
+                                         key=k_filter, options=loop_kw["options"], **kw)
+    with tqdm(total=2, desc="flat and set priors (MJX pushes, batched)", unit="arm",
+              file=sys.stderr) as bar:
+        flat = const(cmgp.PRIOR_MEAN, cmgp.PRIOR_VAR)
+        bar.update()
+        set_arm = const(gt.mean(), gt.var())
+        bar.update()
+    config = LoopConfig(loop_kw["options"], loop_kw["capacity"], 30, loop_kw["form"],
+                        loop_kw["calibrated"])
+    with tqdm(total=n, desc="lifelong CM-GP (MJX pushes per object)", unit="obj",
+              file=sys.stderr) as bar:
+        hist, gp_s, gp_all, cm = Q.lifelong_sequences(specs, seen, k_filter, alpha=alpha,
+                                                      config=config, progress=bar.update, **kw)
+    robot = dict(cm=(cm.robot_time_s, cm.pushes), flat=(flat.robot_time_s, flat.pushes))
+    return (None, hist, gp_s, gp_all, flat.mass_mean, flat.mass_var, set_arm.mass_mean,
+            flat.dt, robot)

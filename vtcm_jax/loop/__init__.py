@@ -12,6 +12,7 @@ from vtcm_jax.loop.lifelong import LoopData as LoopData
 from vtcm_jax.loop.lifelong import LoopHistory as LoopHistory
 from vtcm_jax.loop.lifelong import LoopState as LoopState
 from vtcm_jax.loop.lifelong import init_state as init_state
+from vtcm_jax.loop.lifelong import learn as learn
 from vtcm_jax.loop.lifelong import lifelong_orders as lifelong_orders
 from vtcm_jax.loop.lifelong import loop_step as loop_step
 from vtcm_jax.loop.surprise import ALPHA as ALPHA

@@ -88,26 +88,35 @@ def loop_step(state: LoopState, i, key, data: LoopData, params: F.FilterParams, 
 
     Returns the next carry and this interaction's :class:`LoopHistory` row (without ``order``).
     """
-    refit = lambda g, b, m: cmgp.refit(cmgp.add(g, b, m), n_steps=config.gp_steps)
     # the GP's inputs: one representative per shape (a square fitted as a diamond would look
     # like a new shape to the GP and get its twin's mass with false confidence)
     gp_beta = canonical(data.beta)
-    beta = gp_beta[i]
-    mean0, var0 = cmgp.predict(state.gp_surprise, beta)
+    mean0, var0 = cmgp.predict(state.gp_surprise, gp_beta[i])
     take = lambda tree: jax.tree.map(lambda a: a[i], tree)
     res = estimate(F.prior_belief(data.pose0[i], mean0, var0), take(data.obs), take(data.model),
                    params, key=key, options=config.options)
-    mu_h = res.means[-1, 3]
-    s = surprise_mod.surprise(mu_h, mean0, var0, form=config.form, var_h=res.covs[-1, 3, 3])
+    state, row = learn(state, gp_beta, i, mean0, var0, res.means[-1, 3], res.covs[-1, 3, 3],
+                       data.gt_mass, alpha, config)
+    return state, dict(prior_mean=mean0, prior_var=var0, mass_mean=res.means[:, 3],
+                       mass_var=res.covs[:, 3, 3], **row)
+
+
+def learn(state: LoopState, gp_beta, i, mean0, var0, mu_h, var_h, gt_mass, alpha,
+          config: LoopConfig = LoopConfig()):
+    """The loop's second half for object ``i`` of the shapes ``gp_beta [n, 5]`` (canonical):
+    the surprise of the filter's estimate ``N(mu_h, var_h)`` under the prior ``N(mean0, var0)``
+    (kg, kg^2), the add rule and the refits. ``gt_mass [n]`` only scores the GPs. Returns the
+    next carry and the row's ``surprise, added, gp_mse_surprise, gp_mse_all, data_used``."""
+    refit = lambda g, b, m: cmgp.refit(cmgp.add(g, b, m), n_steps=config.gp_steps)
+    beta = gp_beta[i]
+    s = surprise_mod.surprise(mu_h, mean0, var0, form=config.form, var_h=var_h)
     added = surprise_mod.should_add(s, state.seen, alpha=alpha)  # the first is always added (A9)
     # only a changed dataset needs a refit (a real branch unless vmapped over orders)
     gp_s = jax.lax.cond(added, lambda g: refit(g, beta, mu_h), lambda g: g, state.gp_surprise)
     gp_all = refit(state.gp_all, beta, mu_h)
     seen = state.seen + 1
-    row = dict(prior_mean=mean0, prior_var=var0, mass_mean=res.means[:, 3],
-               mass_var=res.covs[:, 3, 3], surprise=s, added=added,
-               gp_mse_surprise=_gp_mse(gp_s, gp_beta, data.gt_mass),
-               gp_mse_all=_gp_mse(gp_all, gp_beta, data.gt_mass), data_used=gp_s.n / seen)
+    row = dict(surprise=s, added=added, gp_mse_surprise=_gp_mse(gp_s, gp_beta, gt_mass),
+               gp_mse_all=_gp_mse(gp_all, gp_beta, gt_mass), data_used=gp_s.n / seen)
     return LoopState(gp_s, gp_all, seen), row
 
 

@@ -133,6 +133,43 @@ PUSH_CHOICES = ("stable", "info")
 PUSH_S = 5.0  # s, each object's push (the paper's)
 
 
+class Seen(NamedTuple):
+    """What the robot knows of every object before it pushes: the fitted shapes and poses and
+    the padded initial clouds PC_0, plus each object's true pose at rest (the simulator's)."""
+
+    names: list
+    fits: object  # batched SuperquadricFit
+    beta: np.ndarray  # [n, 5] fitted superquadrics
+    fit_pose: np.ndarray  # [n, 3] fitted pose (x, y, yaw), world, m / rad
+    cloud: np.ndarray  # [n, N, 3] PC_0, padded to ``n_points``
+    cloud_mask: np.ndarray  # [n, N] bool
+    true_pose0: np.ndarray  # [n, 3] the simulator's pose (evaluation and simulation only)
+
+
+def look(specs, *, seed: int = 0, n_points: int = 2048, sigma_depth: float = 0.001,
+         perception: str = "realistic") -> Seen:
+    """Three initial views of every object at a seeded random yaw at the table centre, made into
+    PC_0 and fitted (one batched EMS call); ``perception`` as in :func:`prepare`. The random
+    streams are :func:`prepare`'s, so a push after :func:`look` sees the same scene."""
+    if perception not in PERCEPTION:
+        raise ValueError(f"unknown perception {perception!r}")
+    k_cloud = jax.random.split(jax.random.PRNGKey(seed), 3)[0]
+    rng = np.random.default_rng(seed)
+    pose0s = [np.array([0.0, 0.0, rng.uniform(-np.pi, np.pi)]) for _ in specs]
+    if perception == "realistic":
+        pads = [waiting_pad(rng) for _ in specs]
+        clouds, _ = realistic_clouds(specs, pose0s, pads, k_cloud, n_points)
+    else:
+        clouds = _initial_clouds(specs, pose0s, k_cloud, n_points, sigma_depth)
+    pts, mask = pad_clouds(clouds, capacity=capacity(n_points))
+    fits = fit_superquadrics(pts, mask, table=True)  # every scene object rests on the table
+    fit_pose = np.stack([np.asarray(fits.translation)[:, 0], np.asarray(fits.translation)[:, 1],
+                         np.asarray(fits.yaw)], 1).astype(np.float32)
+    pc, pm = zip(*(fixed_size_cloud(c, n_points, rng) for c in clouds), strict=True)
+    return Seen([s.name for s in specs], fits, np.asarray(fits.beta), fit_pose, np.stack(pc),
+                np.stack(pm), np.stack(pose0s))
+
+
 def prepare(specs, *, seed: int = 0, n_points: int = 2048, sigma_force: float = 0.0,
             sigma_depth: float = 0.001, perception: str = "realistic",
             force_sensor: str = "ft300", push_choice: str = "stable",
@@ -140,9 +177,9 @@ def prepare(specs, *, seed: int = 0, n_points: int = 2048, sigma_force: float = 
     """Look at, fit and push every object in the MJX scene; return the loop's inputs.
 
     Per object: a seeded random yaw at the table centre, three initial views made into PC_0, a
-    batched EMS fit of all clouds, a push chosen on the fitted boundary, then the pushes in MJX
-    (batched, one compiled program) with 64 x 64 ray-cast observations (Gaussian depth noise
-    ``sigma_depth`` m) and the pad's force readings.
+    batched EMS fit of all clouds (:func:`look`), a push chosen on the fitted boundary, then
+    the pushes in MJX (batched, one compiled program) with 64 x 64 ray-cast observations
+    (Gaussian depth noise ``sigma_depth`` m) and the pad's force readings.
 
     ``perception``: ``"realistic"`` (default): whole-scene views with the pad waiting beside the
     object (:func:`waiting_pad`), read by the ZED 2i stereo model and segmented
@@ -155,28 +192,17 @@ def prepare(specs, *, seed: int = 0, n_points: int = 2048, sigma_force: float = 
     ``push_choice``: ``"stable"`` (default): one of the 4 most stable boundary pushes at random
     (:func:`vtcm_jax.dynamics.affordance.stable_pushes`); ``"info"``: of the 16 most stable, the
     one whose forces are expected to tell most about the mass under the flat prior and the
-    filter's prior pose variance (:func:`vtcm_jax.dynamics.affordance.info_pushes`).
+    filter's prior pose variance (:func:`vtcm_jax.dynamics.affordance.info_pushes`). Several
+    pushes per object, chosen from the belief as it goes: :mod:`vtcm_jax.pipelines.sequential`.
     """
     if push_choice not in PUSH_CHOICES:
         raise ValueError(f"unknown push choice {push_choice!r}")
-    if perception not in PERCEPTION:
-        raise ValueError(f"unknown perception {perception!r}")
     if force_sensor not in FORCE_SENSORS:
         raise ValueError(f"unknown force sensor {force_sensor!r}")
-    key = jax.random.PRNGKey(seed)
-    k_cloud, k_push, k_sim = jax.random.split(key, 3)
-    rng = np.random.default_rng(seed)
-    pose0s = [np.array([0.0, 0.0, rng.uniform(-np.pi, np.pi)]) for _ in specs]
-    if perception == "realistic":
-        pads = [waiting_pad(rng) for _ in specs]
-        clouds, _ = realistic_clouds(specs, pose0s, pads, k_cloud, n_points)
-    else:
-        clouds = _initial_clouds(specs, pose0s, k_cloud, n_points, sigma_depth)
-    pts, mask = pad_clouds(clouds, capacity=capacity(n_points))
-    fits = fit_superquadrics(pts, mask, table=True)  # every scene object rests on the table
-    betas = np.asarray(fits.beta)
-    fit_pose = np.stack([np.asarray(fits.translation)[:, 0], np.asarray(fits.translation)[:, 1],
-                         np.asarray(fits.yaw)], 1).astype(np.float32)
+    seen = look(specs, seed=seed, n_points=n_points, sigma_depth=sigma_depth,
+                perception=perception)
+    _, k_push, k_sim = jax.random.split(jax.random.PRNGKey(seed), 3)
+    betas, fit_pose = seen.beta, seen.fit_pose
     keys = jax.vmap(lambda i: jax.random.fold_in(k_push, i))(jnp.arange(len(specs)))
     if push_choice == "info":
         n = len(specs)
@@ -186,7 +212,7 @@ def prepare(specs, *, seed: int = 0, n_points: int = 2048, sigma_force: float = 
                                 dt=dt, sigma_touch=float(F.default_params().sigma_touch))
     else:
         cs, ds = stable_pushes(betas, fit_pose, keys)
-    pushes = [dataset.Push(i, 0, pose0s[i], cs[i], ds[i]) for i in range(len(specs))]
+    pushes = [dataset.Push(i, 0, seen.true_pose0[i], cs[i], ds[i]) for i in range(len(specs))]
     records = [None] * len(specs)
     sensor = sensors.ft300() if force_sensor == "ft300" else None
     for p, inter in dataset.run_pushes(specs, pushes, key=k_sim, duration=PUSH_S,
@@ -194,10 +220,9 @@ def prepare(specs, *, seed: int = 0, n_points: int = 2048, sigma_force: float = 
                                        sigma_depth=sigma_depth, batch=min(32, len(specs)),
                                        progress=progress, force_sensor=sensor):
         records[p.obj] = inter
-    pc, pm = zip(*(fixed_size_cloud(c, n_points, rng) for c in clouds), strict=True)
-    models = models_from_logs(records, betas, fit_pose, np.stack(pc), np.stack(pm))
+    models = models_from_logs(records, betas, fit_pose, seen.cloud, seen.cloud_mask)
     obss = jax.tree.map(jnp.asarray, F.observations_from_logs(records))
     data = LoopData(jnp.asarray(betas), jnp.asarray([s.mass for s in specs], jnp.float32),
                     models, obss, jnp.asarray(fit_pose))
-    return Prepared(data, [s.name for s in specs], fits,
+    return Prepared(data, seen.names, seen.fits,
                     np.stack([it.poses for it in records]), float(records[0].dt))

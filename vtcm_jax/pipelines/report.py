@@ -81,10 +81,13 @@ def summary(
     set_means=None,
     alpha: float = ALPHA,
     form: str = FORM,
+    robot: dict | None = None,
 ) -> dict:
     """The ``summary.json`` document (see ``vtcm demo --help``); per object in visiting order.
 
-    ``set_means [n, T+1]`` (natural order) is the optional constant set-prior arm.
+    ``set_means [n, T+1]`` (natural order) is the optional constant set-prior arm; ``robot``
+    maps ``"cm"`` and ``"flat"`` to each arm's ``(robot time [n] s, pushes [n])`` (natural
+    order): approaches, contact and repositioning (:mod:`vtcm_jax.pipelines.sequential`).
     """
     gt = np.asarray(gt)
     order = np.asarray(hist.order)
@@ -114,6 +117,10 @@ def summary(
                 added=bool(hist.added[j]),
             )
         )
+        if robot is not None:
+            per[-1].update(robot_time_s=float(robot["cm"][0][i]), pushes=int(robot["cm"][1][i]),
+                           robot_time_s_flat=float(robot["flat"][0][i]),
+                           pushes_flat=int(robot["flat"][1][i]))
     doc = dict(
         objects=per,
         mse_final_cm=float(np.mean((cm_m[:, -1] - gt[order]) ** 2)),
@@ -137,6 +144,9 @@ def summary(
         "every step (index 0: the prior), kg^2; mse_early_*: its mean over t <= 1 s; arms: cm "
         "(CM-GP prior), flat (N(0.5, 0.25^2)), set (N(mean, var) of the set's true masses).",
     )
+    if robot is not None:
+        doc.update(mean_robot_time_s_cm=float(np.mean(robot["cm"][0])),
+                   mean_robot_time_s_flat=float(np.mean(robot["flat"][0])))
     if orders:
         doc["orders"] = orders
     return doc

@@ -69,7 +69,8 @@ def run_pushes(specs, pushes: list[Push], *, key, duration=5.0, dt=rollout.DT, s
                batch: int = 32, images: bool = True, sigma_force=0.0,
                sigma_depth=0.0, n_points=2000, progress=None, status=None,
                perception: str = "oracle", force_sensor: sensors.ForceSensorParams | None = None,
-               robot: str = "none", arm_in_view: bool = True, skip=frozenset()):
+               robot: str = "none", arm_in_view: bool = True, skip=frozenset(),
+               with_views: bool = True):
     """Run ``pushes`` and yield ``(push, Interaction)`` one by one.
 
     ``robot``: ``"none"`` (the MJX finger-pad scene) or ``"ur5e-panda"``: the MJX robot push
@@ -77,6 +78,8 @@ def run_pushes(specs, pushes: list[Push], *, key, duration=5.0, dt=rollout.DT, s
     links near the camera unless ``arm_in_view`` is False; its realistic initial views see the
     arms where the push starts, removed by a self-filter before segmentation
     (:func:`vtcm_jax.sim.robots.realistic_cloud`).
+    ``with_views``: False skips the initial views and the cloud (a later push of a sequence, whose
+    filter keeps the first push's PC_0); the log then holds empty ones.
     ``skip``: ``(obj, k)`` of pushes already logged (a resumed run): a batch of only such pushes
     is not run, and they are not yielded from a batch that runs. Batch ``b`` always holds the
     same pushes and its noise comes from ``fold_in(key, b)``, so a resumed run logs what an
@@ -167,7 +170,7 @@ def run_pushes(specs, pushes: list[Push], *, key, duration=5.0, dt=rollout.DT, s
                                             arm=robot != "none" and arm_in_view)
                 vc = rollout.stack_cameras([rollout.stack_cameras(v)
                                             for v in _pad_list(view_cams, batch)])
-                if perception == "oracle":
+                if perception == "oracle" and with_views:
                     depth = np.asarray(rollout.initial_views(group, pb.obj, res.qpos[:, 0], vc))
                 imgs = np.asarray(imgs)
             res_np = jax.tree_util.tree_map(np.asarray, res)
@@ -180,7 +183,7 @@ def run_pushes(specs, pushes: list[Push], *, key, duration=5.0, dt=rollout.DT, s
                 oc_j = obs_cams[j]
                 joints = (np.zeros((0, 0), np.float32) if robot == "none" else
                           res_np.qpos[j][:, np.concatenate([group.robot.ur_q, group.robot.pa_q])])
-                if images and perception == "realistic":
+                if images and with_views and perception == "realistic":
                     k_m, k_s = jax.random.split(jax.random.fold_in(k_v, j))
                     if robot == "none":  # the pad parked where its approach starts
                         pad = views.park_pusher(p.contact, p.direction, speed=speed)
@@ -193,13 +196,14 @@ def run_pushes(specs, pushes: list[Push], *, key, duration=5.0, dt=rollout.DT, s
                              if robot == "none" else  # the robot's self-filter first
                              robots.realistic_cloud(dep_j, joints[0], view_cams[j], k_s,
                                                     n_points=n_points))
-                elif images:
+                elif images and with_views:
                     cloud = rollout.views_to_cloud(depth[j], view_cams[j], n_points=n_points,
                                                    key=jax.random.fold_in(k_v, j),
                                                    sigma_depth=sigma_depth)
                     img_j, dep_j = imgs[j], depth[j]
                 else:
-                    img_j = np.zeros((T, oc_j.height, oc_j.width), np.float32)
+                    img_j = (imgs[j] if images else
+                             np.zeros((T, oc_j.height, oc_j.width), np.float32))
                     vh, vw = view_cams[j][0].height, view_cams[j][0].width
                     dep_j, cloud = np.zeros((3, vh, vw), np.float32), np.zeros((0, 3))
                 cams = dict(zip(CAMERA_NAMES, [CameraRecord.from_camera(c)
@@ -212,7 +216,7 @@ def run_pushes(specs, pushes: list[Push], *, key, duration=5.0, dt=rollout.DT, s
                     duration=float(duration), dt=float(dt), images=img_j, forces=forces[j],
                     time=((np.arange(T) + 1) * dt).astype(np.float32),
                     pusher=res_np.pusher[j], pusher_radius=scene.PUSHER_RADIUS,
-                    perception=perception if images else "oracle",
+                    perception=perception if images and with_views else "oracle",
                     approach_forces=approach[j], simulator="mjx", robot=robot,
                     robot_joints=joints)
                 yield p, inter

@@ -1,0 +1,258 @@
+"""Choosing pushes by information gain, pushing again when unsure, stopping when sure.
+
+Three arms per set and seed, each from the flat prior N(0.5, 0.25^2) kg (no CM-GP, so only the
+pushes differ), in the MJX scene with the demo's sensing (realistic views, FT 300-S forces):
+
+* ``stable``: today's choice, one of the 4 most stable boundary pushes at random, one 5 s push;
+* ``stable_stop``: the same choice, pushes from the belief so far (of a length in
+  :data:`SEGMENTS`, each with its most pushes), stopped by the stopping rule;
+* ``info_stop``: the information-gain choice (``affordance.info_pushes``) with the same pushes
+  and stopping rule.
+
+The push length and the stopping threshold (relative posterior std) are chosen on
+``--tune-seeds`` (not reported) by the rule of :func:`choose`; the rounds are pushed once and
+every threshold is applied to them afterwards (``sequential.stop``: exactly what stopping
+online gives).
+
+    python benchmarks/active_push.py --sets paper30,household --seeds 0,1,2,3,4 \
+        --tune-seeds 100,101 --out /tmp/vtcm-bench/active_push
+
+Writes ``active_push.json``, ``active_push.md`` and ``active_push.png`` (robot time and error
+per arm) and ``active_push_choices.png`` (the chosen pushes on fitted footprints) to ``--out``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pickle
+import platform
+import sys
+import time
+
+import jax
+import numpy as np
+
+from vtcm_jax import cmgp
+from vtcm_jax import filter as F
+from vtcm_jax.pipelines import demo as X
+from vtcm_jax.pipelines import report
+from vtcm_jax.pipelines import sequential as Q
+from vtcm_jax.sim.sets import load_objects
+from vtcm_jax.util.cpu_flags import avoid_cpu_wedge
+
+GRID = (0.01, 0.015, 0.02, 0.025, 0.03, 0.04, 0.05, 0.07, 0.1)  # relative std thresholds
+SEGMENTS = {2.0: 3, 5.0: 2}  # push length (s) -> most pushes per object
+ARMS = ("stable", "stable_stop", "info_stop")
+
+
+def cached(path, make):
+    if os.path.exists(path):
+        with open(path, "rb") as f:
+            return pickle.load(f)
+    out = make()
+    with open(path + ".tmp", "wb") as f:
+        pickle.dump(out, f)
+    os.replace(path + ".tmp", path)
+    return out
+
+
+def rounds_of(set_name, seed, segment, cache):
+    """Every arm's rounds on one scene (cached) with pushes of ``segment`` s:
+    ``{"stable": Rounds, "stable_seq": Rounds, "info_seq": Rounds}``, gt masses, the scene as
+    seen."""
+    rounds = SEGMENTS[segment]
+    specs = load_objects(set_name)
+    seen = cached(os.path.join(cache, f"seen-{set_name}-{seed}.pkl"),
+                  lambda: X.look(specs, seed=seed))
+    n = len(specs)
+    prior = (np.full(n, cmgp.PRIOR_MEAN), np.full(n, cmgp.PRIOR_VAR))
+    key = jax.random.fold_in(jax.random.PRNGKey(seed), 18)
+    params = F.default_params()
+    tag = str(rounds) if segment == 2.0 else f"{rounds}x{segment:g}s"
+
+    def go(choice, r, seg):
+        t = time.time()
+        out = Q.run_rounds(specs, seen, *prior, key=key, params=params, push_choice=choice,
+                           rounds=r, segment_s=seg)
+        print(f"  {set_name} seed {seed} {choice} x{r}: {time.time() - t:.0f} s", flush=True)
+        return out
+
+    arms = {
+        "stable": cached(os.path.join(cache, f"r-{set_name}-{seed}-stable.pkl"),
+                         lambda: go("stable", 1, X.PUSH_S)),
+        "stable_seq": cached(os.path.join(cache, f"r-{set_name}-{seed}-stable{tag}.pkl"),
+                             lambda: go("stable", rounds, segment)),
+        "info_seq": cached(os.path.join(cache, f"r-{set_name}-{seed}-info{tag}.pkl"),
+                           lambda: go("info", rounds, segment)),
+    }
+    return arms, np.array([s.mass for s in specs]), seen
+
+
+def metrics(seq: Q.Sequence, gt) -> dict:
+    err = np.abs(seq.mass_mean[:, -1] - gt) / gt
+    t10 = report.converge_time(seq.mass_mean, gt, seq.dt)
+    full = (seq.mass_mean.shape[1] - 1) * seq.dt
+    return dict(median_rel_err=float(np.median(err)), p90_rel_err=float(np.quantile(err, 0.9)),
+                robot_time_s=float(np.mean(seq.robot_time_s)),
+                contact_s=float(np.mean(seq.contact_s)), pushes=float(np.mean(seq.pushes)),
+                stopped=float(np.mean(seq.stopped)),
+                t10_s=float(np.mean(np.where(np.isfinite(t10), t10, full))),
+                converged=float(np.mean(np.isfinite(t10))))
+
+
+def evaluate(arms, gt, stop_std) -> dict:
+    return {"stable": metrics(Q.stop(arms["stable"]), gt),
+            "stable_stop": metrics(Q.stop(arms["stable_seq"], stop_std), gt),
+            "info_stop": metrics(Q.stop(arms["info_seq"], stop_std), gt)}
+
+
+def choose(tune) -> tuple[float, float]:
+    """The rule: of the push lengths :data:`SEGMENTS` and thresholds :data:`GRID` at which the
+    information-gain arm's median final error, averaged over the tuning runs ``tune``
+    (``{segment: [(rounds, gt), ...]}``), is at most the stable single push's (the issue asks
+    for within 1.1x; 1.0 leaves room for seed noise), the one of least mean robot time; the
+    longest push and the smallest threshold if none is. Returns ``(segment s, threshold)``."""
+    best = None
+    for seg, runs in tune.items():
+        for s in GRID:
+            ev = [evaluate(a, g, s) for a, g in runs]
+            err = np.mean([e["info_stop"]["median_rel_err"] for e in ev])
+            ref = np.mean([e["stable"]["median_rel_err"] for e in ev])
+            t = np.mean([e["info_stop"]["robot_time_s"] for e in ev])
+            if err <= ref and (best is None or t < best[0]):
+                best = (t, seg, s)
+    return (best[1], best[2]) if best else (max(SEGMENTS), min(GRID))
+
+
+def averaged(runs) -> dict:
+    return {arm: {k: float(np.mean([r[arm][k] for r in runs])) for k in runs[0][arm]}
+            for arm in ARMS}
+
+
+def table(res) -> str:
+    lines = ["| set | arm | median err | p90 err | robot time (s) | contact (s) | pushes | "
+             "stopped | t10 contact (s) | robot time / stable |", "|" + "---|" * 10]
+    for set_name, r in res.items():
+        a = r["mean"]
+        for arm in ARMS:
+            m = a[arm]
+            lines.append(
+                f"| {set_name} | {arm} | {100 * m['median_rel_err']:.2f} % | "
+                f"{100 * m['p90_rel_err']:.1f} % | {m['robot_time_s']:.2f} | "
+                f"{m['contact_s']:.2f} | {m['pushes']:.2f} | {100 * m['stopped']:.0f} % | "
+                f"{m['t10_s']:.2f} | {m['robot_time_s'] / a['stable']['robot_time_s']:.2f} |")
+    return "\n".join(lines)
+
+
+def figure(res, path):
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(res), figsize=(5.5 * len(res), 4), squeeze=False)
+    for ax, (set_name, r) in zip(axes[0], res.items(), strict=True):
+        for arm, c in zip(ARMS, ("tab:gray", "tab:blue", "tab:red"), strict=True):
+            xs = [run[arm]["robot_time_s"] for run in r["runs"]]
+            ys = [100 * run[arm]["median_rel_err"] for run in r["runs"]]
+            ax.scatter(xs, ys, color=c, alpha=0.5, s=18)
+            ax.scatter(np.mean(xs), np.mean(ys), color=c, s=90, marker="D", label=arm,
+                       edgecolor="k")
+        ax.set(title=f"{set_name} ({r['segment_s']:g} s pushes, stop at std/mean <= "
+                     f"{r['stop_std']:g})",
+               xlabel="robot time per object (s)", ylabel="median final mass error (%)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def choices_figure(seen, seq: Q.Sequence, idx, path):
+    """The chosen pushes (arrows, numbered) on the fitted footprints at the fitted pose."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(idx), figsize=(3 * len(idx), 3), squeeze=False)
+    phi = np.linspace(0, 2 * np.pi, 361)
+    for ax, i in zip(axes[0], idx, strict=True):
+        e2, a1, a2 = seen.beta[i, 1], seen.beta[i, 2], seen.beta[i, 3]
+        c, s = np.cos(phi), np.sin(phi)
+        x = a1 * np.sign(c) * np.abs(c) ** e2
+        y = a2 * np.sign(s) * np.abs(s) ** e2
+        x0, y0, yaw = seen.fit_pose[i]
+        R = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+        pts = (R @ np.stack([x, y])).T + [x0, y0]
+        ax.plot(pts[:, 0], pts[:, 1], "k-", lw=1)
+        for k in range(int(seq.pushes[i])):
+            p, d = seq.contacts[i, k], seq.directions[i, k]
+            ax.annotate("", p, p - 0.04 * d, arrowprops=dict(arrowstyle="->", color=f"C{k}"))
+            ax.text(*(p - 0.05 * d), str(k + 1), color=f"C{k}", fontsize=8)
+        ax.set_aspect("equal")
+        ax.set_title(f"{seen.names[i]}: {int(seq.pushes[i])} push(es)", fontsize=8)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    avoid_cpu_wedge()
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sets", default="paper30,household")
+    ap.add_argument("--seeds", default="0,1,2,3,4")
+    ap.add_argument("--tune-seeds", default="100,101", help="seeds of the threshold choice")
+    ap.add_argument("--stop-std", type=float, default=None,
+                    help="use this threshold (and --segment) instead of choosing them on "
+                         "--tune-seeds")
+    ap.add_argument("--segment", type=float, default=Q.SEGMENT_S, choices=tuple(SEGMENTS),
+                    help="push length (s) with --stop-std")
+    ap.add_argument("--out", default=os.path.join(os.environ.get("TMPDIR", "/tmp"), "vtcm-bench",
+                                                  "active_push"))
+    a = ap.parse_args(argv)
+    os.makedirs(a.out, exist_ok=True)
+    cache = os.path.join(a.out, "cache")
+    os.makedirs(cache, exist_ok=True)
+    ints = lambda s: [int(x) for x in s.split(",") if x]
+    sets = a.sets.split(",")
+    t0 = time.time()
+    stop_std, segment = a.stop_std, a.segment
+    if stop_std is None:
+        tune = {seg: [rounds_of(s, seed, seg, cache)[:2] for s in sets
+                      for seed in ints(a.tune_seeds)] for seg in SEGMENTS}
+        segment, stop_std = choose(tune)
+        print(f"chosen on seeds {a.tune_seeds}: {segment:g} s pushes, stop at {stop_std}",
+              flush=True)
+    res = {}
+    for s in sets:
+        runs = []
+        for seed in ints(a.seeds):
+            arms, gt, seen = rounds_of(s, seed, segment, cache)
+            runs.append(evaluate(arms, gt, stop_std))
+            if seed == ints(a.seeds)[0]:
+                choices_figure(seen, Q.stop(arms["info_seq"], stop_std), [0, 5, 10, 15][
+                    :len(gt)], os.path.join(a.out, f"active_push_choices_{s}.png"))
+        res[s] = dict(runs=runs, mean=averaged(runs), stop_std=stop_std, segment_s=segment,
+                      seeds=ints(a.seeds))
+    doc = dict(results=res, stop_std=stop_std, segment_s=segment, rounds=SEGMENTS[segment],
+               tune_seeds=ints(a.tune_seeds), reposition_s=Q.REPOSITION_S, grid=list(GRID),
+               segments={str(k): v for k, v in SEGMENTS.items()},
+               seconds=time.time() - t0, machine=platform.node(), cpu_count=os.cpu_count(),
+               backend=jax.default_backend(), jax=jax.__version__,
+               date=time.strftime("%Y-%m-%d %H:%M"))
+    with open(os.path.join(a.out, "active_push.json"), "w") as f:
+        json.dump(doc, f, indent=1)
+    md = table(res)
+    with open(os.path.join(a.out, "active_push.md"), "w") as f:
+        f.write(md + "\n")
+    figure(res, os.path.join(a.out, "active_push.png"))
+    print(md)
+    print(f"{time.time() - t0:.0f} s -> {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
