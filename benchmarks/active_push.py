@@ -11,7 +11,7 @@ pushes differ), in the MJX scene with the demo's sensing (realistic views, FT 30
 
 The push length and the stopping threshold (relative posterior std) are chosen on
 ``--tune-seeds`` (not reported) by the rule of :func:`choose`; the rounds are pushed once and
-every threshold is applied to them afterwards (``sequential.stop``: exactly what stopping
+every threshold is applied to them afterwards (``sequential.apply_stop``: exactly what stopping
 online gives).
 
     python benchmarks/active_push.py --sets paper30,household --seeds 0,1,2,3,4 \
@@ -103,9 +103,9 @@ def metrics(seq: Q.Sequence, gt) -> dict:
 
 
 def evaluate(arms, gt, stop_std) -> dict:
-    return {"stable": metrics(Q.stop(arms["stable"]), gt),
-            "stable_stop": metrics(Q.stop(arms["stable_seq"], stop_std), gt),
-            "info_stop": metrics(Q.stop(arms["info_seq"], stop_std), gt)}
+    return {"stable": metrics(Q.apply_stop(arms["stable"]), gt),
+            "stable_stop": metrics(Q.apply_stop(arms["stable_seq"], stop_std), gt),
+            "info_stop": metrics(Q.apply_stop(arms["info_seq"], stop_std), gt)}
 
 
 def choose(tune) -> tuple[float, float]:
@@ -147,23 +147,32 @@ def table(res) -> str:
 
 
 def figure(res, path):
+    """Per set: time to within 10 % for good (contact time) and robot time per object, each
+    arm's mean over seeds (bars) and every seed (dots), the median final error above."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(res), figsize=(5.5 * len(res), 4), squeeze=False)
-    for ax, (set_name, r) in zip(axes[0], res.items(), strict=True):
-        for arm, c in zip(ARMS, ("tab:gray", "tab:blue", "tab:red"), strict=True):
-            xs = [run[arm]["robot_time_s"] for run in r["runs"]]
-            ys = [100 * run[arm]["median_rel_err"] for run in r["runs"]]
-            ax.scatter(xs, ys, color=c, alpha=0.5, s=18)
-            ax.scatter(np.mean(xs), np.mean(ys), color=c, s=90, marker="D", label=arm,
-                       edgecolor="k")
-        ax.set(title=f"{set_name} ({r['segment_s']:g} s pushes, stop at std/mean <= "
-                     f"{r['stop_std']:g})",
-               xlabel="robot time per object (s)", ylabel="median final mass error (%)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+    fig, axes = plt.subplots(2, len(res), figsize=(4.8 * len(res), 6.5), squeeze=False)
+    colors = ("tab:gray", "tab:blue", "tab:red")
+    for j, (set_name, r) in enumerate(res.items()):
+        for row, (key, label) in enumerate((("t10_s", "time to within 10 % for good (s)"),
+                                            ("robot_time_s", "robot time per object (s)"))):
+            ax = axes[row, j]
+            for x, (arm, c) in enumerate(zip(ARMS, colors, strict=True)):
+                ys = [run[arm][key] for run in r["runs"]]
+                ax.bar(x, np.mean(ys), color=c, alpha=0.6)
+                ax.scatter(np.full(len(ys), x), ys, color="k", s=8, zorder=3)
+                if row == 1:
+                    err = 100 * np.mean([run[arm]["median_rel_err"] for run in r["runs"]])
+                    ax.text(x, np.mean(ys), f"{err:.2f} %", ha="center", va="bottom",
+                            fontsize=8)
+            ax.set_xticks(range(len(ARMS)), ARMS, fontsize=8)
+            ax.set_ylabel(label, fontsize=8)
+            ax.grid(alpha=0.3, axis="y")
+        axes[0, j].set_title(f"{set_name}: {r['segment_s']:g} s pushes, stop at sigma/mu <= "
+                             f"{r['stop_std']:g}\n(above the bars: median final error)",
+                             fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -233,7 +242,7 @@ def main(argv=None) -> int:
             arms, gt, seen = rounds_of(s, seed, segment, cache)
             runs.append(evaluate(arms, gt, stop_std))
             if seed == ints(a.seeds)[0]:
-                choices_figure(seen, Q.stop(arms["info_seq"], stop_std), [0, 5, 10, 15][
+                choices_figure(seen, Q.apply_stop(arms["info_seq"], stop_std), [0, 5, 10, 15][
                     :len(gt)], os.path.join(a.out, f"active_push_choices_{s}.png"))
         res[s] = dict(runs=runs, mean=averaged(runs), stop_std=stop_std, segment_s=segment,
                       seeds=ints(a.seeds))

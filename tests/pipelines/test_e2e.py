@@ -195,5 +195,5 @@ def test_rounds_end_once_every_object_is_sure(rounds):
     _, _, full, sure = rounds
     assert sure.mass_mean.shape[1] == 1  # a loose threshold: all stop in the first push
     np.testing.assert_array_equal(sure.mass_mean[:, 0], full.mass_mean[:, 0])
-    seq = Q.stop(sure, 0.99)
+    seq = Q.apply_stop(sure, 0.99)
     assert seq.stopped.all() and (seq.pushes == 1).all()

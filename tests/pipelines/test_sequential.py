@@ -47,7 +47,7 @@ def test_stop_equals_the_online_loop(stop_std, max_pushes):
     rounds = Q.Rounds(mean, var, rng.normal(size=(n, R, 2)), rng.normal(size=(n, R, 2)),
                       np.zeros((n, R, 3)), np.zeros((n, R, Ts + 1, 3)), np.full((n, R), np.nan),
                       dt=0.1, approach_s=0.3)
-    seq = Q.stop(rounds, stop_std, max_pushes)
+    seq = Q.apply_stop(rounds, stop_std, max_pushes)
     for i, (cm, cv, pushes, contact, robot, hit) in enumerate(
             _online(mean, var, 0.1, 0.3, stop_std, max_pushes)):
         np.testing.assert_allclose(seq.mass_mean[i], cm)
@@ -59,3 +59,22 @@ def test_stop_equals_the_online_loop(stop_std, max_pushes):
         assert np.isnan(seq.contacts[i, pushes:]).all()
     if stop_std == 0.08:  # some stop early, some run out of pushes: the rule is exercised
         assert 0 < seq.stopped.sum() < n and (seq.pushes < max_pushes).any()
+
+
+def test_touch_point_is_where_the_line_enters_the_true_footprint():
+    # a 8 x 6 cm box at (0.01, -0.02), turned 30 degrees; a push line aimed at its centre from
+    # the +x side, whose chosen contact lies 4 mm inside (the pose estimate is off)
+    from vtcm_jax.sim.objects import box, footprint_polygon
+
+    poly = footprint_polygon(box("b", (0.04, 0.03, 0.02), 0.3))
+    pose = np.array([0.01, -0.02, np.pi / 6])
+    R = np.array([[np.cos(pose[2]), -np.sin(pose[2])], [np.sin(pose[2]), np.cos(pose[2])]])
+    d = -(R @ [1.0, 0.0])  # along the box's -x axis, through the centre
+    face = pose[:2] + R @ [0.04, 0.0]  # where the line meets the +x face
+    got = Q.touch_point(poly, pose, face - 0.004 * d, d)  # the chosen contact: 4 mm inside
+    np.testing.assert_allclose(got, face, atol=1e-9)
+    got = Q.touch_point(poly, pose, face + 0.01 * d * -1, d)  # 1 cm outside: closes in
+    np.testing.assert_allclose(got, face, atol=1e-9)
+    # a line that misses the object keeps the chosen contact
+    miss = face + R @ [0.0, 0.1]
+    np.testing.assert_allclose(Q.touch_point(poly, pose, miss, d), miss)
