@@ -17,8 +17,10 @@ online gives).
     python benchmarks/active_push.py --sets paper30,household --seeds 0,1,2,3,4 \
         --tune-seeds 100,101 --out /tmp/vtcm-bench/active_push
 
-Writes ``active_push.json``, ``active_push.md`` and ``active_push.png`` (robot time and error
-per arm) and ``active_push_choices.png`` (the chosen pushes on fitted footprints) to ``--out``.
+Writes ``active_push.json``, ``active_push.md``, ``active_push.png`` (time to 10 % and robot
+time per arm), ``active_push_tradeoff.png`` (error against robot time over every push length and
+threshold, on the reported seeds) and ``active_push_choices_SET.png`` (the chosen pushes on
+fitted footprints) to ``--out``.
 """
 
 from __future__ import annotations
@@ -178,28 +180,75 @@ def figure(res, path):
     plt.close(fig)
 
 
-def choices_figure(seen, seq: Q.Sequence, idx, path):
-    """The chosen pushes (arrows, numbered) on the fitted footprints at the fitted pose."""
+def tradeoff(set_name, seeds, cache) -> dict:
+    """Mean robot time and median final error over ``seeds`` for every push length and
+    threshold: ``{segment: {arm: [[threshold, robot time s, median error], ...]}}``."""
+    out = {}
+    for seg in SEGMENTS:
+        runs = [rounds_of(set_name, seed, seg, cache)[:2] for seed in seeds]
+        rows = {arm: [] for arm in ARMS[1:]}
+        for s in GRID:
+            ev = [evaluate(a, g, s) for a, g in runs]
+            for arm in rows:
+                rows[arm].append([s, float(np.mean([e[arm]["robot_time_s"] for e in ev])),
+                                  float(np.mean([e[arm]["median_rel_err"] for e in ev]))])
+        base = [evaluate(a, g, None)["stable"] for a, g in runs]
+        out[seg] = dict(rows, stable=[[None, float(np.mean([b["robot_time_s"] for b in base])),
+                                       float(np.mean([b["median_rel_err"] for b in base]))]])
+    return out
+
+
+def tradeoff_figure(curves, path):
+    """Median final error against robot time, every threshold of :data:`GRID` a point."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, len(idx), figsize=(3 * len(idx), 3), squeeze=False)
+    fig, axes = plt.subplots(1, len(curves), figsize=(5.2 * len(curves), 4), squeeze=False)
+    for ax, (set_name, by_seg) in zip(axes[0], curves.items(), strict=True):
+        for seg, rows in by_seg.items():
+            for arm, c in (("stable_stop", "tab:blue"), ("info_stop", "tab:red")):
+                xy = np.array([r[1:] for r in rows[arm]])
+                ax.plot(xy[:, 0], 100 * xy[:, 1], "o-" if seg == max(SEGMENTS) else "s--",
+                        color=c, ms=3, label=f"{arm}, {seg:g} s pushes")
+        b = next(iter(by_seg.values()))["stable"][0]
+        ax.scatter(b[1], 100 * b[2], color="k", marker="*", s=120, zorder=4,
+                   label="stable, one 5 s push")
+        ax.axhline(110 * b[2], color="k", lw=0.6, ls=":")
+        ax.axvline(0.6 * b[1], color="k", lw=0.6, ls=":")
+        ax.set(title=f"{set_name}: error vs robot time over the thresholds",
+               xlabel="robot time per object (s)", ylabel="median final mass error (%)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def choices_figure(seen, rounds: Q.Rounds, seq: Q.Sequence, idx, path):
+    """The chosen pushes (arrows, numbered) on the fitted footprint at the pose estimate each
+    was chosen at (push k's outline in its arrow's colour)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(idx), figsize=(3.2 * len(idx), 3.4), squeeze=False)
     phi = np.linspace(0, 2 * np.pi, 361)
+    c, s = np.cos(phi), np.sin(phi)
     for ax, i in zip(axes[0], idx, strict=True):
         e2, a1, a2 = seen.beta[i, 1], seen.beta[i, 2], seen.beta[i, 3]
-        c, s = np.cos(phi), np.sin(phi)
-        x = a1 * np.sign(c) * np.abs(c) ** e2
-        y = a2 * np.sign(s) * np.abs(s) ** e2
-        x0, y0, yaw = seen.fit_pose[i]
-        R = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
-        pts = (R @ np.stack([x, y])).T + [x0, y0]
-        ax.plot(pts[:, 0], pts[:, 1], "k-", lw=1)
+        local = np.stack([a1 * np.sign(c) * np.abs(c) ** e2, a2 * np.sign(s) * np.abs(s) ** e2])
         for k in range(int(seq.pushes[i])):
-            p, d = seq.contacts[i, k], seq.directions[i, k]
-            ax.annotate("", p, p - 0.04 * d, arrowprops=dict(arrowstyle="->", color=f"C{k}"))
-            ax.text(*(p - 0.05 * d), str(k + 1), color=f"C{k}", fontsize=8)
-        ax.set_aspect("equal")
+            x0, y0, yaw = rounds.est_pose[i, k]
+            R = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+            pts = (R @ local).T + [x0, y0]
+            ax.plot(pts[:, 0], pts[:, 1], "-", color=f"C{k}", lw=1)
+            p, d = rounds.contacts[i, k], rounds.directions[i, k]
+            ax.annotate("", p, p - 0.03 * d, arrowprops=dict(arrowstyle="->", color=f"C{k}"))
+            ax.text(*(p - 0.036 * d), str(k + 1), color=f"C{k}", fontsize=8, ha="center",
+                    va="center")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.margins(0.15)
         ax.set_title(f"{seen.names[i]}: {int(seq.pushes[i])} push(es)", fontsize=8)
         ax.set_xticks([])
         ax.set_yticks([])
@@ -242,11 +291,16 @@ def main(argv=None) -> int:
             arms, gt, seen = rounds_of(s, seed, segment, cache)
             runs.append(evaluate(arms, gt, stop_std))
             if seed == ints(a.seeds)[0]:
-                choices_figure(seen, Q.apply_stop(arms["info_seq"], stop_std), [0, 5, 10, 15][
-                    :len(gt)], os.path.join(a.out, f"active_push_choices_{s}.png"))
+                choices_figure(seen, arms["info_seq"], Q.apply_stop(arms["info_seq"], stop_std),
+                               [0, 5, 10, 15][:len(gt)],
+                               os.path.join(a.out, f"active_push_choices_{s}.png"))
         res[s] = dict(runs=runs, mean=averaged(runs), stop_std=stop_std, segment_s=segment,
                       seeds=ints(a.seeds))
-    doc = dict(results=res, stop_std=stop_std, segment_s=segment, rounds=SEGMENTS[segment],
+    curves = {s: tradeoff(s, ints(a.seeds), cache) for s in sets}
+    tradeoff_figure(curves, os.path.join(a.out, "active_push_tradeoff.png"))
+    doc = dict(results=res, tradeoff={s: {str(k): v for k, v in c.items()}
+                                      for s, c in curves.items()},
+               stop_std=stop_std, segment_s=segment, rounds=SEGMENTS[segment],
                tune_seeds=ints(a.tune_seeds), reposition_s=Q.REPOSITION_S, grid=list(GRID),
                segments={str(k): v for k, v in SEGMENTS.items()},
                seconds=time.time() - t0, machine=platform.node(), cpu_count=os.cpu_count(),

@@ -139,7 +139,7 @@ def test_demo_default_is_one_push_of_5_s(demo):
 
 def test_demo_pushes_again_until_sure(seq_demo):
     doc = seq_demo
-    assert len(doc["mass_mse_cm"]) == 2 * 20 + 1  # two 2 s pushes at 0.1 s, held after a stop
+    assert len(doc["mass_mse_cm"]) == 2 * 50 + 1  # two 5 s pushes at 0.1 s, held after a stop
     for o in doc["objects"]:
         for arm in ("", "_flat"):
             p, t = o["pushes" + arm], o["robot_time_s" + arm]
@@ -173,15 +173,16 @@ def rounds(demo, seq_demo):
 
 def test_each_push_continues_from_the_last(rounds):
     specs, seen, r, _ = rounds
-    assert r.mass_mean.shape == (3, 2, 21) and r.true_pose.shape == (3, 2, 21, 3)
+    assert r.mass_mean.shape == (3, 2, 51) and r.true_pose.shape == (3, 2, 51, 3)
     # the filter continues its posterior, the scene the object's pose where the push left it
     np.testing.assert_array_equal(r.mass_mean[:, 1, 0], r.mass_mean[:, 0, -1])
     np.testing.assert_array_equal(r.mass_var[:, 1, 0], r.mass_var[:, 0, -1])
-    # (up to the tens of micrometres the contact solver lets a body settle by in one step)
-    np.testing.assert_allclose(r.true_pose[:, 1, 0], r.true_pose[:, 0, -1], atol=1e-4)
-    np.testing.assert_allclose(r.true_pose[:, 0, 0], seen.true_pose0, atol=1e-4)
+    # (up to the tenth of a millimetre the pad, touching from the start, moves it by the first
+    # logged sample)
+    np.testing.assert_allclose(r.true_pose[:, 1, 0], r.true_pose[:, 0, -1], atol=3e-4)
+    np.testing.assert_allclose(r.true_pose[:, 0, 0], seen.true_pose0, atol=3e-4)
     moved = np.linalg.norm(r.true_pose[:, 0, -1, :2] - r.true_pose[:, 0, 0, :2], axis=1)
-    assert (moved > 0.02).all()  # 2 s at 25 mm/s pushes every object on
+    assert (moved > 0.05).all()  # 5 s at 25 mm/s pushes every object on
     # the second push is chosen at the tracked pose (within 1 cm), from a surer mass belief
     err = np.linalg.norm(r.est_pose[:, 1, :2] - r.true_pose[:, 0, -1, :2], axis=1)
     assert (err < 0.01).all()

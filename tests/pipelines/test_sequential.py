@@ -61,6 +61,22 @@ def test_stop_equals_the_online_loop(stop_std, max_pushes):
         assert 0 < seq.stopped.sum() < n and (seq.pushes < max_pushes).any()
 
 
+def test_rounds_that_ended_early_are_padded_to_the_most_pushes():
+    # every object sure within the first round (run_rounds ends there): the sequence still has
+    # the shape of max_pushes rounds, held after the stop
+    rng = np.random.default_rng(1)
+    n, Ts = 4, 5
+    mean = rng.uniform(0.2, 1.0, (n, 1, Ts + 1))
+    var = (0.01 * mean) ** 2
+    rounds = Q.Rounds(mean, var, rng.normal(size=(n, 1, 2)), rng.normal(size=(n, 1, 2)),
+                      np.zeros((n, 1, 3)), np.zeros((n, 1, Ts + 1, 3)), np.full((n, 1), np.nan),
+                      dt=0.1, approach_s=0.3)
+    seq = Q.apply_stop(rounds, 0.05, max_pushes=3)
+    assert seq.mass_mean.shape == (n, 3 * Ts + 1) and (seq.pushes == 1).all()
+    np.testing.assert_array_equal(seq.mass_mean[:, 2:], np.repeat(mean[:, 0, 1:2], 3 * Ts - 1, 1))
+    assert np.isnan(seq.contacts[:, 1:]).all() and seq.stopped.all()
+
+
 def test_touch_point_is_where_the_line_enters_the_true_footprint():
     # a 8 x 6 cm box at (0.01, -0.02), turned 30 degrees; a push line aimed at its centre from
     # the +x side, whose chosen contact lies 4 mm inside (the pose estimate is off)

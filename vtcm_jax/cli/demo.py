@@ -107,9 +107,9 @@ def register(subparsers) -> None:
                         "tell most about the mass (nats, closed form over the pose belief), "
                         "from the belief before each push")
     p.add_argument("--max-pushes", type=int, default=1, metavar="P",
-                   help="most pushes per object (default 1: one 5 s push, as the paper); with "
-                        "P > 1 each push lasts 2 s and is chosen from the belief left by the "
-                        "last, the object where that push left it")
+                   help="most pushes per object, 5 s each (default 1, as the paper); each "
+                        "after the first is chosen from the belief the last one left, on the "
+                        "object where it left it")
     p.add_argument("--stop-std", type=float, default=None, metavar="S",
                    help="stop pushing an object once its mass posterior's relative std "
                         "sigma/mu is <= S (a fraction, e.g. 0.03; default: never stop early)")

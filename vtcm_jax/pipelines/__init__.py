@@ -59,7 +59,6 @@ from vtcm_jax.pipelines.sequential import apply_stop as apply_stop
 from vtcm_jax.pipelines.sequential import lifelong_sequences as lifelong_sequences
 from vtcm_jax.pipelines.sequential import run_rounds as run_rounds
 from vtcm_jax.pipelines.sequential import run_sequences as run_sequences
-from vtcm_jax.pipelines.sequential import segment_length as segment_length
 from vtcm_jax.pipelines.sequential import take as take
 from vtcm_jax.pipelines.sequential import touch_point as touch_point
 from vtcm_jax.pipelines.study import DT as DT

@@ -40,9 +40,10 @@ from vtcm_jax.pipelines.demo import PUSH_CHOICES, PUSH_S, Seen
 from vtcm_jax.sim import dataset, rollout, sensors
 from vtcm_jax.sim.objects import footprint_polygon
 
-SEGMENT_S = 2.0
-"""s, one push of a sequence: 5 cm at 25 mm/s, two fifths of the paper's single 5 s push, so
-three pushes cover a little more than it does (project choice)."""
+SEGMENT_S = PUSH_S
+"""s, one push of a sequence: the paper's 5 s. Chosen on seeds 100-101 of both built-in sets
+(``benchmarks/active_push.py``, not the reported seeds): sequences of 2 s pushes ended 1.6-3.4 %
+off (median), against 1.3-1.5 % with 5 s pushes; each new push starts from rest again."""
 
 REPOSITION_S = 2.0
 """s, moving the finger to the next push: lift, about 0.4 m around the object and down at
@@ -106,12 +107,6 @@ class Sequence(NamedTuple):
     contacts: np.ndarray  # [n, P, 2] pushes made (NaN after the last)
     directions: np.ndarray  # [n, P, 2]
     dt: float
-
-
-def segment_length(max_pushes: int) -> float:
-    """The push length (s): the paper's :data:`PUSH_S` for a single push, else
-    :data:`SEGMENT_S`."""
-    return PUSH_S if max_pushes == 1 else SEGMENT_S
 
 
 def run_rounds(specs, seen: Seen, prior_mean, prior_var, *, key, params: F.FilterParams,
@@ -194,8 +189,17 @@ def apply_stop(rounds: Rounds, stop_std: float | None = None,
                max_pushes: int | None = None) -> Sequence:
     """The stopping rule on ``rounds``: each object's pushes up to the first filter step with
     ``sqrt(var) / mean <= stop_std`` (``None``: never), at most ``max_pushes`` (default: all
-    rounds). Exactly what stopping online gives (module docstring)."""
-    R = rounds.mass_mean.shape[1] if max_pushes is None else max_pushes
+    rounds; more than ``rounds`` holds, i.e. rounds that ended early once all were sure, are
+    padded). Exactly what stopping online gives (module docstring)."""
+    have = rounds.mass_mean.shape[1]
+    R = have if max_pushes is None else max_pushes
+    if R > have:  # the rounds ended early, every object sure: what follows is held anyway
+        last = lambda x: np.repeat(x[:, -1:, -1:], x.shape[2], 2)
+        more = lambda x, fill: np.concatenate([x] + [fill(x)] * (R - have), 1)
+        rounds = rounds._replace(
+            mass_mean=more(rounds.mass_mean, last), mass_var=more(rounds.mass_var, last),
+            contacts=more(rounds.contacts, lambda x: np.full_like(x[:, :1], np.nan)),
+            directions=more(rounds.directions, lambda x: np.full_like(x[:, :1], np.nan)))
     mean, var = rounds.mass_mean[:, :R], rounds.mass_var[:, :R]
     n, _, T1 = mean.shape
     Ts = T1 - 1
@@ -219,14 +223,12 @@ def apply_stop(rounds: Rounds, stop_std: float | None = None,
 
 
 def run_sequences(specs, seen: Seen, prior_mean, prior_var, *, key, params: F.FilterParams,
-                  max_pushes: int = 1, stop_std: float | None = None,
-                  segment_s: float | None = None, **kw) -> Sequence:
-    """:func:`run_rounds` then :func:`apply_stop`: every object's pushes until sure or out of pushes
-    (``segment_s`` default :func:`segment_length`; keywords ``kw`` as :func:`run_rounds`)."""
-    seg = segment_length(max_pushes) if segment_s is None else segment_s
+                  max_pushes: int = 1, stop_std: float | None = None, **kw) -> Sequence:
+    """:func:`run_rounds` then :func:`apply_stop`: every object's pushes until sure or out of
+    pushes (keywords ``kw`` as :func:`run_rounds`)."""
     r = run_rounds(specs, seen, prior_mean, prior_var, key=key, params=params,
-                   rounds=max_pushes, segment_s=seg, stop_std=stop_std, **kw)
-    return apply_stop(r, stop_std)
+                   rounds=max_pushes, stop_std=stop_std, **kw)
+    return apply_stop(r, stop_std, max_pushes)
 
 
 def take(seen: Seen, idx) -> Seen:
