@@ -132,15 +132,15 @@ def run(args) -> int:
         raise InputError("--max-pushes: must be >= 1")
     if args.stop_std is not None and not 0 < args.stop_std < 1:
         raise InputError(f"--stop-std: must be a fraction in (0, 1), got {args.stop_std}")
+    sequential = args.max_pushes > 1 or args.stop_std is not None
+    if sequential and args.orders:
+        raise InputError("--orders: not with --max-pushes > 1 or --stop-std (the pushes of a "
+                         "sequence depend on the order's priors)")
     check_output_dir(args.out, "--out")
 
     specs = load_objects(args.objects)
     if len(specs) < 2:
         raise InputError("--objects: the loop needs at least 2 objects")
-    sequential = args.max_pushes > 1 or args.stop_std is not None
-    if sequential and args.orders:
-        raise InputError("--orders: not with --max-pushes > 1 or --stop-std (the pushes of a "
-                         "sequence depend on the order's priors)")
     os.makedirs(args.out, exist_ok=True)
     t0 = time.time()
     n = len(specs)
