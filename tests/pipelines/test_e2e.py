@@ -4,6 +4,8 @@ Small on purpose (3 objects, C = 32) so that CI runs it in a couple of minutes."
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import os
 
@@ -123,11 +125,12 @@ STOP = 0.05
 def seq_demo(demo):
     d, _ = demo
     out = d / "seq"
-    rc = main(["demo", "--objects", str(d / "three.json"), "--out", str(out), "--sigma-points",
-               "32", "--seed", "1", "--max-pushes", "2", "--stop-std", str(STOP),
-               "--push-choice", "info"])
+    with contextlib.redirect_stdout(io.StringIO()) as printed:
+        rc = main(["demo", "--objects", str(d / "three.json"), "--out", str(out),
+                   "--sigma-points", "32", "--seed", "1", "--max-pushes", "2", "--stop-std",
+                   str(STOP), "--push-choice", "info"])
     assert rc == 0
-    return json.loads((out / "summary.json").read_text())
+    return json.loads((out / "summary.json").read_text()), printed.getvalue()
 
 
 def test_demo_default_is_one_push_of_5_s(demo):
@@ -138,7 +141,10 @@ def test_demo_default_is_one_push_of_5_s(demo):
 
 
 def test_demo_pushes_again_until_sure(seq_demo):
-    doc = seq_demo
+    doc, printed = seq_demo
+    mean = lambda k: np.mean([o[k] for o in doc["objects"]])
+    assert doc["mean_robot_time_s_cm"] == pytest.approx(mean("robot_time_s"))
+    assert f"robot time per object: with CM {mean('robot_time_s'):.1f} s" in printed
     assert len(doc["mass_mse_cm"]) == 2 * 50 + 1  # two 5 s pushes at 0.1 s, held after a stop
     for o in doc["objects"]:
         for arm in ("", "_flat"):
@@ -157,7 +163,7 @@ def test_demo_pushes_again_until_sure(seq_demo):
 
 
 @pytest.fixture(scope="module")
-def rounds(demo, seq_demo):
+def rounds(demo, seq_demo):  # after the demo, whose programs it reuses
     """Rounds of the library call, with the demo's shapes (its compiled programs)."""
     d, _ = demo
     specs = load_objects(str(d / "three.json"))

@@ -198,6 +198,10 @@ def run(args) -> int:
         f"mean time to 10 %: with CM {doc['mean_t_converge_cm']:.2f} s, flat "
         f"{doc['mean_t_converge_flat']:.2f} s"
     )
+    pushes = lambda arm: np.mean([o["pushes" + arm] for o in doc["objects"]])
+    print(f"robot time per object: with CM {doc['mean_robot_time_s_cm']:.1f} s "
+          f"({pushes(''):.2f} pushes), flat {doc['mean_robot_time_s_flat']:.1f} s "
+          f"({pushes('_flat'):.2f} pushes)")
     j = min(15, n) - 1
     print(
         f"CM-GP MSE after {j + 1} interactions: surprise {doc['gp_mse_surprise'][j]:.4g}, "
