@@ -20,7 +20,7 @@ JIT_ALLOWED = {
     "filter/estimator.py": 3,  # estimate_batch, models_from_logs' packing, occlusion masks
     "filter/learn.py": 2,  # loss_fn, loss_and_grad
     "pipelines/demo.py": 2,  # run_loop, run_orders
-    "pipelines/sequential.py": 2,  # the loop's prior and learn step, object by object
+    "pipelines/sequential.py": 1,  # the loop's learn step, object by object
     "pipelines/study.py": 1,  # run_cell
     "pipelines/synthetic.py": 1,  # make_interactions
     "shape/fit.py": 3,  # fit_superquadrics' prepare, round, polish+finish programs

@@ -158,8 +158,8 @@ def test_demo_pushes_again_until_sure(seq_demo):
         assert rel <= STOP + 1e-6 or (o["pushes"] == 2 and o["robot_time_s"] == pytest.approx(
             2 * (Q.SEGMENT_S + sensors.APPROACH_S) + Q.REPOSITION_S))
         assert abs(o["final_mass_cm"] - o["gt_mass"]) < 0.25 * o["gt_mass"]
-    # the loop's prior and learn step compiled once for all objects
-    assert Q._learn._cache_size() == 1 and Q._prior._cache_size() == 1
+    # the loop's learn step compiled once for all objects
+    assert Q._learn._cache_size() == 1
 
 
 @pytest.fixture(scope="module")

@@ -23,7 +23,6 @@ from vtcm_jax.loop.lifelong import LoopConfig
 from vtcm_jax.pipelines import demo as X
 from vtcm_jax.pipelines import report
 from vtcm_jax.pipelines import sequential as Q
-from vtcm_jax.sim import sensors
 from vtcm_jax.sim.sets import load_objects
 from vtcm_jax.util.padding import capacity
 
@@ -243,9 +242,9 @@ def _single_push(args, specs, k_filter, params, alpha, loop_kw, say, t0):
                                         alpha=alpha, **loop_kw)
         jax.block_until_ready(hist)
         bar.update()
-    approach = (sensors.approach_steps(prep.dt) * prep.dt if args.force_sensor == "ft300"
-                else 0.0)
-    one = (np.full(n, approach + X.PUSH_S), np.ones(n, int))
+    pushes = np.ones(n, int)
+    one = (Q.robot_time(np.full(n, X.PUSH_S), pushes,
+                        Q.approach_time(args.force_sensor, prep.dt)), pushes)
     return (prep, hist, gp_s, gp_all, flat.means[:, :, 3], flat.covs[:, :, 3, 3],
             set_arm.means[:, :, 3], prep.dt, dict(cm=one, flat=one))
 
@@ -269,8 +268,7 @@ def _sequences(args, specs, k_filter, params, alpha, loop_kw, say, t0):
         bar.update()
         set_arm = const(gt.mean(), gt.var())
         bar.update()
-    config = LoopConfig(loop_kw["options"], loop_kw["capacity"], 30, loop_kw["form"],
-                        loop_kw["calibrated"])
+    config = LoopConfig(**loop_kw)
     with tqdm(total=n, desc="lifelong CM-GP (MJX pushes per object)", unit="obj",
               file=sys.stderr) as bar:
         hist, gp_s, gp_all, cm = Q.lifelong_sequences(specs, seen, k_filter, alpha=alpha,

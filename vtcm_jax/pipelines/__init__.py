@@ -56,7 +56,9 @@ from vtcm_jax.pipelines.sequential import SEGMENT_S as SEGMENT_S
 from vtcm_jax.pipelines.sequential import Rounds as Rounds
 from vtcm_jax.pipelines.sequential import Sequence as Sequence
 from vtcm_jax.pipelines.sequential import apply_stop as apply_stop
+from vtcm_jax.pipelines.sequential import approach_time as approach_time
 from vtcm_jax.pipelines.sequential import lifelong_sequences as lifelong_sequences
+from vtcm_jax.pipelines.sequential import robot_time as robot_time
 from vtcm_jax.pipelines.sequential import run_rounds as run_rounds
 from vtcm_jax.pipelines.sequential import run_sequences as run_sequences
 from vtcm_jax.pipelines.sequential import take as take

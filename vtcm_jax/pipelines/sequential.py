@@ -29,8 +29,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vtcm_jax import cmgp
 from vtcm_jax import filter as F
-from vtcm_jax.cmgp import gp as cmgp
 from vtcm_jax.dynamics.affordance import info_pushes, stable_pushes
 from vtcm_jax.filter.estimator import estimate_batch, models_from_logs
 from vtcm_jax.geometry.superquadric import canonical
@@ -79,6 +79,18 @@ def touch_point(poly, pose, contact, direction, reach: float = REACH):
         u = (d[0] * r[:, 1] - d[1] * r[:, 0]) / det
     ok = (np.abs(det) > 1e-12) & (u >= 0) & (u <= 1) & (t >= 0) & (t <= 2 * reach)
     return o + np.min(t[ok]) * d if ok.any() else np.asarray(contact, np.float64)
+
+
+def approach_time(force_sensor: str, dt: float) -> float:
+    """s of zero-load approach before each push's contact: the FT 300-S model's tare window,
+    none for the ``"ideal"`` sensor."""
+    return sensors.approach_steps(dt) * dt if force_sensor == "ft300" else 0.0
+
+
+def robot_time(contact_s, pushes, approach_s: float):
+    """Robot time per object (s): each push's approach and the contact, plus
+    :data:`REPOSITION_S` before every push after the first."""
+    return contact_s + pushes * approach_s + (pushes - 1) * REPOSITION_S
 
 
 class Rounds(NamedTuple):
@@ -173,8 +185,8 @@ def run_rounds(specs, seen: Seen, prior_mean, prior_var, *, key, params: F.Filte
                                                 np.stack(out["mass_var"], 1),
                                                 stop_std)[1].all():
             break
-    approach = sensors.approach_steps(dt) * dt if sensor is not None else 0.0
-    return Rounds(**{k: np.stack(v, 1) for k, v in out.items()}, dt=dt, approach_s=approach)
+    return Rounds(**{k: np.stack(v, 1) for k, v in out.items()}, dt=dt,
+                  approach_s=approach_time(force_sensor, dt))
 
 
 def _first_stop(mean, var, stop_std):
@@ -217,8 +229,8 @@ def apply_stop(rounds: Rounds, stop_std: float | None = None,
     made = np.arange(R)[None] < pushes[:, None]
     nan = lambda x: np.where(made[..., None], x[:, :R], np.nan)
     contact_s = used * rounds.dt
-    robot = contact_s + pushes * rounds.approach_s + (pushes - 1) * REPOSITION_S
-    return Sequence(held(curve_m), held(curve_v), pushes, contact_s, robot, hit,
+    return Sequence(held(curve_m), held(curve_v), pushes, contact_s,
+                    robot_time(contact_s, pushes, rounds.approach_s), hit,
                     nan(rounds.contacts), nan(rounds.directions), rounds.dt)
 
 
@@ -239,7 +251,6 @@ def take(seen: Seen, idx) -> Seen:
 
 
 _learn = jax.jit(learn, static_argnames=("config",))
-_prior = jax.jit(lambda gp, beta: cmgp.predict(gp, beta))  # the loop's own prediction
 
 
 def lifelong_sequences(specs, seen: Seen, key, params: F.FilterParams, *, alpha=ALPHA,
@@ -259,7 +270,7 @@ def lifelong_sequences(specs, seen: Seen, key, params: F.FilterParams, *, alpha=
     state = init_state(config)
     rows, seqs = [], []
     for i in range(n):  # sequential by nature: each prior is the GP after the objects before
-        mean0, var0 = _prior(state.gp_surprise, gp_beta[i])
+        mean0, var0 = cmgp.predict(state.gp_surprise, gp_beta[i])
         seq = run_sequences(specs, seen, np.asarray([mean0]), np.asarray([var0]),
                             key=jax.random.fold_in(key, i), params=params, objects=[i],
                             max_pushes=max_pushes, stop_std=stop_std, **kw)

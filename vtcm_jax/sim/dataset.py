@@ -168,9 +168,9 @@ def run_pushes(specs, pushes: list[Push], *, key, duration=5.0, dt=rollout.DT, s
                 imgs = rollout.observations(group, pb.obj, res, oc, key=k_i,
                                             sigma_depth=sigma_depth,
                                             arm=robot != "none" and arm_in_view)
-                vc = rollout.stack_cameras([rollout.stack_cameras(v)
-                                            for v in _pad_list(view_cams, batch)])
                 if perception == "oracle" and with_views:
+                    vc = rollout.stack_cameras([rollout.stack_cameras(v)
+                                                for v in _pad_list(view_cams, batch)])
                     depth = np.asarray(rollout.initial_views(group, pb.obj, res.qpos[:, 0], vc))
                 imgs = np.asarray(imgs)
             res_np = jax.tree_util.tree_map(np.asarray, res)
