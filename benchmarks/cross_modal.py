@@ -63,8 +63,8 @@ def prepared(set_name, seed, cache_dir):
     return prep
 
 
-def run_one(prep, seed, *, form, alpha, calibrated=True, options=F.FilterOptions(),
-            baselines=None, contact_gain=None):
+def run_one(prep, seed, *, form, alpha, calibrated=True, learn_mean=False,
+            options=F.FilterOptions(), baselines=None, contact_gain=None):
     """All arms on one prepared scene; returns a flat dict of figures. ``contact_gain`` (if
     given) replaces the filter's push-model gain (the literal settings use 0)."""
     data, dt = prep.data, prep.dt
@@ -82,7 +82,8 @@ def run_one(prep, seed, *, form, alpha, calibrated=True, options=F.FilterOptions
         baselines = (np.asarray(flat.means[:, :, 3]), np.asarray(cset.means[:, :, 3]))
     cap = max(8, 1 << int(np.ceil(np.log2(n))))
     hist, _, _ = X.run_loop(data, jnp.arange(n), k_filter, params, alpha=alpha, options=options,
-                            capacity=cap, form=form, calibrated=calibrated)
+                            capacity=cap, form=form, calibrated=calibrated,
+                            learn_mean=learn_mean)
     order = np.asarray(hist.order)
     arms = {"cm": np.asarray(hist.mass_mean), "flat": baselines[0][order],
             "set": baselines[1][order]}
@@ -145,8 +146,11 @@ def main(argv=None) -> int:
                     help="every arm with the paper's literal settings (pipelines.study.LITERAL: "
                          "joint weights, plain 1/C draws, Liu-West h^2 V, contact_gain 0, the "
                          "printed surprise at --alpha, default the library's)")
+    ap.add_argument("--cm-gp", default="calibrated", choices=("calibrated", "learned-mean"),
+                    help="the loop's CM-GP model (vtcm demo --cm-gp)")
     args = ap.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
+    gp_kw = dict(learn_mean=args.cm_gp == "learned-mean")
     from vtcm_jax.cli import avoid_cpu_wedge
     from vtcm_jax.util import compile_cache
 
@@ -158,7 +162,7 @@ def main(argv=None) -> int:
     t0 = time.time()
     doc = dict(machine=f"{platform.node()} ({os.cpu_count()} CPUs), {jax.devices()[0]}",
                jax=jax.__version__, date=time.strftime("%Y-%m-%d"), sets=sets, seeds=seeds,
-               sweep_seeds=sweep_seeds)
+               sweep_seeds=sweep_seeds, cm_gp=args.cm_gp)
     form, alpha = args.form or S.FORM, S.ALPHA if args.alpha is None else args.alpha
     if sweep_seeds:
         rows = {}
@@ -168,7 +172,8 @@ def main(argv=None) -> int:
                 base = None
                 for f, alphas in GRID.items():
                     for a in alphas:
-                        r, base = run_one(prep, seed, form=f, alpha=a, baselines=base)
+                        r, base = run_one(prep, seed, form=f, alpha=a, baselines=base,
+                                          **gp_kw)
                         rows.setdefault((f, a), []).append(r)
                         print(f"sweep {set_name} seed {seed} {f} alpha {a:g}: GP@15 "
                               f"{r['gp_mse_surprise']:.4g}/{r['gp_mse_all']:.4g}, data "
@@ -193,7 +198,7 @@ def main(argv=None) -> int:
     for set_name in sets:
         for seed in seeds:
             prep = prepared(set_name, seed, args.out)
-            r, _ = run_one(prep, seed, form=form, alpha=alpha, **lit)
+            r, _ = run_one(prep, seed, form=form, alpha=alpha, **lit, **gp_kw)
             r["seed"] = seed
             res.setdefault(set_name, []).append(r)
             print(f"{set_name} seed {seed}: early cm/flat {r['cm']['mse_early']:.4g}/"
@@ -202,7 +207,8 @@ def main(argv=None) -> int:
                   flush=True)
     doc["results"] = res
     doc["seconds"] = time.time() - t0
-    md = (f"Cross-modal figures{', literal settings' if args.literal else ''}, surprise "
+    md = (f"Cross-modal figures{', literal settings' if args.literal else ''}, CM-GP "
+          f"{args.cm_gp}, surprise "
           f"{form} alpha {alpha:g}; {doc['machine']}, jax "
           f"{doc['jax']}, {doc['date']}, {doc['seconds']:.0f} s (scene preparation cached).\n\n"
           + table(res) + "\n")

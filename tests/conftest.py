@@ -7,9 +7,21 @@ module-level jitted callables and session-scoped fixtures.
 from __future__ import annotations
 
 import os
+import shutil
+import tempfile
 
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=true")
 os.environ.setdefault("MUJOCO_GL", "disable")
+# One compilation cache for the whole session, never the user's (~/.cache/vtcm_jax): made by the
+# first process (pytest itself), inherited by the xdist workers and the CLI subprocesses, so a
+# program that several of them compile is compiled once; removed at the end (a cold cache each
+# run, as on a fresh machine).
+if "_VTCM_TEST_CACHE" not in os.environ:
+    os.environ["_VTCM_TEST_CACHE"] = tempfile.mkdtemp(prefix="vtcm-test-cache-")
+    _OWN_CACHE = os.environ["_VTCM_TEST_CACHE"]
+else:
+    _OWN_CACHE = None
+os.environ["VTCM_CACHE_DIR"] = os.environ["_VTCM_TEST_CACHE"]
 
 from vtcm_jax.util.cpu_flags import avoid_cpu_wedge  # noqa: E402
 
@@ -18,6 +30,24 @@ avoid_cpu_wedge()  # before any test computes (import vtcm_jax does the same)
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
+
+# The slowest files first (seconds on the 2-core CPU, `pytest --durations`, 2026-12-18), with
+# `--no-loadscope-reorder` (pyproject), so xdist hands them out first and the two workers end
+# together; the rest keep their order.
+SLOW_FILES = ("pipelines/test_e2e.py", "sim/test_robot_mjx.py", "test_notebooks.py",
+              "shape/test_ems.py", "pipelines/test_study.py", "filter/test_learn.py",
+              "sim/test_sim.py", "test_entry_points.py", "filter/test_mass_update.py",
+              "filter/test_properties.py", "sim/test_robots.py")
+
+
+def pytest_collection_modifyitems(items):
+    rank = {"tests/" + f: i for i, f in enumerate(SLOW_FILES)}
+    items.sort(key=lambda it: rank.get(it.nodeid.split("::")[0], len(SLOW_FILES)))
+
+
+def pytest_unconfigure(config):
+    if _OWN_CACHE is not None and not hasattr(config, "workerinput"):
+        shutil.rmtree(_OWN_CACHE, ignore_errors=True)
 
 
 def tol(dtype) -> float:

@@ -266,6 +266,59 @@ def test_calibrated_gp_is_the_flat_prior_far_from_data():
     np.testing.assert_allclose(var, [v - v / 2 + v, 2 * v], rtol=1e-4)
 
 
+def test_learned_mean_moves_the_prior_toward_the_objects_seen():
+    """``learn_mean``: before data N(0.5, 0.25^2); after one object (0.9 kg) it moves toward
+    it, at the object by the mean's and shape's shares of the variance, far from it by the
+    mean's alone (closed form: the mean prior's, c's and sigma_n^2's variances are
+    v = 0.0625 / 3 each, the hyperprior's modes)."""
+    x = np.array([1.0, 1.0, 0.05, 0.04, 0.03])
+    far = np.array([0.1, 1.9, 0.5, 0.4, 0.002])
+    m = cmgp.gp.empty(8, learn_mean=True)
+    mu, var = cmgp.predict(m, far)
+    np.testing.assert_allclose([mu, var], [0.5, 0.0625], rtol=1e-6)
+    m = cmgp.gp.refit(cmgp.gp.add(m, x, 0.9))
+    mu, var = cmgp.predict(m, np.stack([x, far]))
+    v = cmgp.PRIOR_VAR / 3
+    # K_y = 3v; at x k* = 2v (mean + shape), far k* = v (the mean alone);
+    # mean 0.5 + k* / 3v (0.9 - 0.5), variance (prior 3v) - k*^2 / 3v
+    np.testing.assert_allclose(mu, [0.5 + 0.4 * 2 / 3, 0.5 + 0.4 / 3], rtol=1e-5)
+    np.testing.assert_allclose(var, [3 * v - 4 * v / 3, 3 * v - v / 3], rtol=1e-4)
+    with pytest.raises(ValueError, match="learn_mean"):
+        cmgp.gp.empty(8, learn_mean=True, log_mass=True)
+
+
+def test_constant_mean_prior_matches_the_explicit_basis_function_form():
+    """``learn_mean``: the constant mean with prior N(0.5, B), carried as a constant kernel
+    term, equals Rasmussen & Williams (2006) eq. 2.41 in NumPy float64: the explicit posterior
+    of the mean, beta = (B^-1 + h^T K^-1 h)^-1 (h^T K^-1 y + B^-1 b0), and the extra variance
+    r^T (B^-1 + h^T K^-1 h)^-1 r, r = 1 - h^T K^-1 k*."""
+    rng = np.random.default_rng(5)
+    n, c, ell, s2 = 6, 0.03, 0.7, 0.01
+    X = np.column_stack([rng.uniform(0.2, 1.8, (n, 2)), rng.uniform(0.02, 0.12, (n, 3))])
+    y = rng.uniform(0.1, 0.9, n)
+    Xq = np.column_stack([rng.uniform(0.2, 1.8, (4, 2)), rng.uniform(0.02, 0.12, (4, 3))])
+    m = cmgp.gp.empty(8, learn_mean=True)
+    for xi, yi in zip(X, y, strict=True):
+        m = cmgp.gp.add(m, xi, yi)
+    m = cmgp.gp.with_params(cmgp.gp.refit(m), amp=c, length=ell, noise=s2)
+    mu, var = cmgp.predict(m, Xq)
+
+    feat = lambda A: np.column_stack([A[:, :2], np.log(A[:, 2:])]) / cmgp.gp.FEATURE_SCALE
+    k = lambda A, B: c * np.exp(-0.5 * ((feat(A)[:, None] - feat(B)[None]) ** 2).sum(-1) / ell**2)
+    b0, B = cmgp.PRIOR_MEAN, cmgp.gp.LEARN_MEAN_SPLIT[0]
+    Ky = k(X, X) + s2 * np.eye(n)
+    Ks = k(X, Xq)
+    Ki = np.linalg.inv(Ky)
+    h = np.ones(n)
+    A = 1.0 / B + h @ Ki @ h
+    beta = (h @ Ki @ y + b0 / B) / A
+    want_mu = beta + Ks.T @ Ki @ (y - beta)
+    r = 1.0 - h @ Ki @ Ks
+    want_var = c - np.einsum("ij,ik,kj->j", Ks, Ki, Ks) + r**2 / A + s2
+    np.testing.assert_allclose(mu, want_mu, rtol=2e-4)
+    np.testing.assert_allclose(var, want_var, rtol=2e-3)
+
+
 def test_plain_gp_is_overconfident_at_one_object():
     """Negative control: the plain A8 model, fitted on one object, is far too confident."""
     assert _z2(1, calibrated=False, set_name="paper30") > 4.0

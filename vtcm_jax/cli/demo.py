@@ -78,9 +78,11 @@ def register(subparsers) -> None:
                    help="surprise form (A20; default: the documented sweep's choice)")
     p.add_argument("--alpha", type=float, default=None,
                    help="surprise threshold (default: the documented sweep's choice)")
-    p.add_argument("--cm-gp", default="calibrated", choices=("calibrated", "plain"),
+    p.add_argument("--cm-gp", default="calibrated",
+                   choices=("calibrated", "learned-mean", "plain"),
                    help="CM-GP model: calibrated (mass in kg, the flat prior as the GP's prior, "
-                        "hyperpriors; default) or plain (the A8 model)")
+                        "hyperpriors; default), learned-mean (the same, also learning the "
+                        "set's mean mass) or plain (the A8 model)")
     p.add_argument("--mass-update", default="conjugate", choices=("conjugate", "liu-west"),
                    help="filter mass update: conjugate (Rao-Blackwellised, default) or liu-west")
     p.add_argument(
@@ -149,7 +151,8 @@ def run(args) -> int:
     opts = F.FilterOptions(n_sigma=args.sigma_points, mass_update=args.mass_update)
     form = args.surprise or S.FORM
     alpha = S.ALPHA if args.alpha is None else args.alpha
-    loop_kw = dict(options=opts, capacity=cap, form=form, calibrated=args.cm_gp == "calibrated")
+    loop_kw = dict(options=opts, capacity=cap, form=form, calibrated=args.cm_gp != "plain",
+                   learn_mean=args.cm_gp == "learned-mean")
     key = jax.random.PRNGKey(args.seed)
     # the same filter key for both arms: common random numbers (pipelines.demo.run_loop)
     k_filter, k_orders = jax.random.split(key)

@@ -47,7 +47,14 @@ the default is a hierarchical model whose prior, before any data, *is* the flat 
   split equally, for want of knowing better (:data:`POPULATION_SPLIT`), into the variance
   that shape explains (the kernel amplitude ``c``) and the variance it cannot explain (the
   white noise ``sigma_n^2``: fills and materials; the filter's final estimates add 3-10 %).
-  So with no data, or far from it, the prediction is N(0.5, 0.25^2);
+  So with no data, or far from it, the prediction is N(0.5, 0.25^2). Option
+  ``learn_mean=True``: the objects of one home share a mean mass, unknown, so A9's variance
+  is split in three (:data:`LEARN_MEAN_SPLIT`): a constant mean with prior N(0.5, PRIOR_VAR /
+  3), integrated out as a constant kernel term (Rasmussen & Williams 2006, Sec. 2.7), then
+  ``c`` and ``sigma_n^2``; far from every object seen, the prediction moves toward their mean.
+  Not the default: at n = 1-3 it is overconfident on paper30, whose spread exceeds A9's (mean
+  z^2 of a held-out object 1.6-2.2, against 1.3-1.5), though it lowers household's early
+  mass MSE (benchmarks/README.md);
 * ``c`` and ``sigma_n^2`` are MAP estimates under log-normal hyperpriors (:class:`HyperPrior`)
   with those medians (log-sd 0.5 and 1.5); the length scales have median 1 in the fixed units
   (log-sd 1), bounded below by the fit's resolution (``LENGTH_MIN``);
@@ -105,6 +112,8 @@ DEFAULT_BOUNDS = Bounds()
 
 # A9's variance split into (shape-explained c, unexplained sigma_n^2), kg^2
 POPULATION_SPLIT = (PRIOR_VAR / 2, PRIOR_VAR / 2)
+# learn_mean=True: (the set's mean mass, shape-explained c, unexplained sigma_n^2), kg^2
+LEARN_MEAN_SPLIT = (PRIOR_VAR / 3, PRIOR_VAR / 3, PRIOR_VAR / 3)
 MIN_FIT = 4  # objects from which the calibrated model's hyper-parameters are fitted
 
 
@@ -118,6 +127,8 @@ class HyperPrior(NamedTuple):
 
 
 DEFAULT_HYPERPRIOR = HyperPrior()  # the calibrated model in kg
+LEARN_MEAN_HYPERPRIOR = HyperPrior((float(np.log(LEARN_MEAN_SPLIT[1])), 0.5), (0.0, 1.0),
+                                   (float(np.log(LEARN_MEAN_SPLIT[2])), 1.5))
 LOG_HYPERPRIOR = HyperPrior((float(np.log(0.5)), 0.5), (0.0, 1.0), (float(np.log(0.1)), 1.5))
 
 
@@ -141,8 +152,8 @@ class Model(NamedTuple):
     gls_mean: jax.Array  # [] bool: GLS constant mean with its variance added (R&W eq. 2.42)
     hyper: jax.Array  # [3, 2] (mean, std) of the log-normal hyperpriors; std 0 = none (MLE)
     mean_prior: jax.Array  # [2] (mean, variance) of the constant mean, raw target units:
-    #                        variance 0 = known (the mean function), inf = vague GLS (eq. 2.42);
-    #                        no other variance is used
+    #                        finite variance (0: known) = a constant kernel term of that
+    #                        variance around that mean; inf = vague GLS (eq. 2.42)
 
     @property
     def n(self) -> jax.Array:
@@ -156,24 +167,30 @@ def _float():
 
 def empty(capacity: int = CAPACITY, *, calibrated: bool = True, additive: bool = False,
           log_mass: bool = False, volume_mean: bool = False,
-          hyperprior: HyperPrior | None = None) -> Model:
+          hyperprior: HyperPrior | None = None, learn_mean: bool = False) -> Model:
     """An empty model of fixed ``capacity``; predicts the flat prior N(0.5, 0.25^2) (A9).
 
     ``calibrated`` (default) selects the calibrated model of the module docstring (mass in kg,
     natural units, A9 as the GP's prior, MAP under ``hyperprior``); ``False`` the plain A8
     model. ``log_mass`` models log mass instead (calibrated: with :data:`LOG_HYPERPRIOR` and a
     vague GLS mean), ``volume_mean`` the log apparent density ``log(y / V(beta))``.
-    ``hyperprior`` (calibrated only) defaults to the one of the target.
+    ``hyperprior`` (calibrated only) defaults to the one of the target. ``learn_mean``
+    (calibrated, mass target): the set's mean mass is learned (module docstring).
     """
     f = _float()
     log_target = log_mass or volume_mean
+    if learn_mean and (log_target or not calibrated):
+        raise ValueError("learn_mean needs the calibrated model of mass")
     if hyperprior is None:
-        hyperprior = LOG_HYPERPRIOR if log_target else DEFAULT_HYPERPRIOR
+        hyperprior = (LOG_HYPERPRIOR if log_target else
+                      LEARN_MEAN_HYPERPRIOR if learn_mean else DEFAULT_HYPERPRIOR)
     hyper = np.asarray([hyperprior.log_amp, hyperprior.log_length, hyperprior.log_noise], float)
     if not calibrated:
         hyper[:, 1] = 0.0
-    # the constant mean: A9's, known (kg); estimated (GLS, vague prior) for log targets
-    mean_prior = [0.0, np.inf] if log_target else [PRIOR_MEAN, 0.0]
+    # the constant mean: A9's, known (kg), or N(A9's, its share of A9's variance) when learned;
+    # estimated (GLS, vague prior) for log targets
+    mean_var = LEARN_MEAN_SPLIT[0] if learn_mean else 0.0
+    mean_prior = [0.0, np.inf] if log_target else [PRIOR_MEAN, mean_var]
     return Model(
         X=jnp.zeros((capacity, D), f), y=jnp.zeros((capacity,), f),
         mask=jnp.zeros((capacity,), bool),
@@ -215,11 +232,12 @@ class _Masked(kernels.Kernel):
         return m1 * m2 * self.base.evaluate(x1, x2)
 
 
-def _kernel(log_amp, log_length, additive):
+def _kernel(log_amp, log_length, additive, mean_var=0.0):
     rbf = transforms.Linear(jnp.exp(-log_length), kernels.ExpSquared())
     amp = jnp.exp(log_amp)
     # both forms are cheap; select without a Python branch so `additive` can be a traced leaf
-    return _Masked(_Select(amp * rbf, kernels.Constant(amp) + rbf, additive))
+    return _Masked(_Select(amp * rbf, kernels.Constant(amp) + rbf, additive)
+                   + kernels.Constant(mean_var))
 
 
 class _Select(kernels.Kernel):
@@ -261,7 +279,15 @@ def _standardised(model: Model):
 
 def _gp(model: Model, log_amp, log_length, log_noise, Xs, maskf) -> GaussianProcess:
     diag = jnp.where(maskf > 0, jnp.exp(log_noise), 1.0)
-    return GaussianProcess(_kernel(log_amp, log_length, model.additive), (Xs, maskf), diag=diag)
+    return GaussianProcess(_kernel(log_amp, log_length, model.additive, _mean_var(model)),
+                           (Xs, maskf), diag=diag)
+
+
+def _mean_var(model: Model):
+    """Variance of the constant mean in normalised target units (0 when known or vague)."""
+    v = model.mean_prior[1]
+    ok = model.gls_mean & jnp.isfinite(v)
+    return jnp.where(ok, jnp.where(ok, v, 0.0) / model.y_std**2, 0.0)
 
 
 def _lml(model: Model, log_amp, log_length, log_noise, Xs, maskf, t):
@@ -327,7 +353,8 @@ def refit(model: Model, *, key=None, bounds: Bounds = DEFAULT_BOUNDS, n_steps: i
     y_std = jnp.where(y_std > 1e-12, y_std, jnp.where(model.log_mass, 0.5, PRIOR_STD))
     y_std = jnp.where(model.natural, 1.0, y_std)
     # a known mean function centres the targets, so the LML is that of the GP with this mean
-    y_mean = jnp.where(model.gls_mean & (model.mean_prior[1] == 0), model.mean_prior[0], y_mean)
+    y_mean = jnp.where(model.gls_mean & jnp.isfinite(model.mean_prior[1]), model.mean_prior[0],
+                       y_mean)
     model = model._replace(x_mean=x_mean, x_std=x_std, y_mean=y_mean, y_std=y_std)
     Xs, maskf, t = _standardised(model)
 
@@ -418,15 +445,16 @@ def predict(model: Model, Xq, *, include_noise: bool = True, sigma_min: float = 
     gp = _gp(model, model.log_amp, model.log_length, model.log_noise, Xs, maskf)
     Xqs = (_features(model, Xq) - model.x_mean) / model.x_std
     ones = jnp.ones(Xq.shape[0], Xq.dtype)
-    # constant mean: known (mean_prior variance 0: b = b0, nothing added), or GLS with a vague
-    # prior (R&W eq. 2.42): b = h^T K^-1 t / h^T K^-1 h with h the mask; the prediction uses
-    # t - b h, and (1 - h^T K^-1 k*)^2 / (h^T K^-1 h) joins the variance
+    # constant mean: with a Gaussian prior (finite mean_prior variance: b = b0, its variance is
+    # in the kernel), or GLS with a vague prior (R&W eq. 2.42): b = h^T K^-1 t / h^T K^-1 h
+    # with h the mask; the prediction uses t - b h, and (1 - h^T K^-1 k*)^2 / (h^T K^-1 h)
+    # joins the variance
     Ky = gp.kernel((Xs, maskf), (Xs, maskf)) + jnp.diag(
         jnp.where(maskf > 0, jnp.exp(model.log_noise), 1.0))
     Lk = jnp.linalg.cholesky(Ky)
     solve = lambda v: jax.scipy.linalg.cho_solve((Lk, True), v)
     Kinv_h = solve(maskf)
-    known = model.mean_prior[1] == 0
+    known = jnp.isfinite(model.mean_prior[1])
     b0 = (model.mean_prior[0] - model.y_mean) / model.y_std
     hKh = jnp.maximum(maskf @ Kinv_h, 1e-12)
     b = jnp.where(known, b0, (Kinv_h @ t) / hKh)
