@@ -12,7 +12,10 @@ the same objects and initial yaws:
   low-pass and quantisation, not in noise level).
 
 Two more arms take the halves apart: realistic views with the oracle's force readings, and
-oracle views with the FT 300-S model.
+oracle views with the FT 300-S model. Each FT 300-S arm is also filtered, on the same scene,
+with the offline tare (``<arm>_offline``: the offset interpolated between the approach and the
+retreat after the push, what ``vtcm estimate`` uses; the final estimate only exists after the
+push, so the retreat is known then).
 
 The push is chosen on each arm's own fit, so the two arms' pushes differ where the fits do. Each
 arm's objects are filtered from the flat prior N(0.5, 0.25^2) (A9), so the figure measures what
@@ -89,11 +92,12 @@ def shape_errors(prep, specs, meshes) -> list[float]:
     return out
 
 
-def mass_errors(prep, seed: int) -> list[float]:
+def mass_errors(prep, seed: int, *, offline: bool = False) -> list[float]:
     """|final mass - true| / true of every object, filtered from the flat prior with the demo's
-    filter key."""
+    filter key (``offline``: the observations with the offline tare)."""
     k_filter = jax.random.split(jax.random.PRNGKey(seed))[0]
-    run = X.flat_baseline(prep.data, k_filter, F.default_params())
+    data = prep.data._replace(obs=prep.offline_obs) if offline else prep.data
+    run = X.flat_baseline(data, k_filter, F.default_params())
     m = np.asarray(run.means[:, -1, 3], np.float64)
     gt = np.asarray(prep.data.gt_mass, np.float64)
     return list(np.abs(m - gt) / gt)
@@ -114,7 +118,8 @@ def main(argv=None):
     specs = objects.paper30()[: a.objects]
     meshes = shapegen.object_meshes()[: a.objects]
     bench = Bench("perception_ablation")
-    errs = {arm: {"shape": [], "mass": []} for arm in ARMS}
+    ft = [arm for arm in ARMS if ARMS[arm]["force_sensor"] == "ft300"]
+    errs = {arm: {"shape": [], "mass": []} for arm in [*ARMS, *(f + "_offline" for f in ft)]}
     for seed in (int(s) for s in a.seeds.split(",")):
         for arm in ARMS:
             t0 = time.perf_counter()
@@ -125,6 +130,12 @@ def main(argv=None):
             errs[arm]["mass"] += m
             bench.record(seed=seed, arm=arm, prep_s=t_prep, names=prep.names, shape_rel_err=s,
                          mass_rel_err=m)
+            if arm in ft:
+                m = mass_errors(prep, seed, offline=True)
+                errs[arm + "_offline"]["shape"] += s
+                errs[arm + "_offline"]["mass"] += m
+                bench.record(seed=seed, arm=arm + "_offline", names=prep.names,
+                             shape_rel_err=s, mass_rel_err=m)
     table = {arm: {k: summary(v) for k, v in e.items()} for arm, e in errs.items()}
     print("| arm | shape median | shape worst | mass median | mass p90 |")
     print("|---|---|---|---|---|")
@@ -133,7 +144,10 @@ def main(argv=None):
               f"{100 * t['mass']['median']:.2f} % | {100 * t['mass']['p90']:.2f} % |")
     ratios = {k: table["realistic"][k]["median"] / table["oracle"][k]["median"]
               for k in ("shape", "mass")}
-    print(f"realistic / oracle medians: shape {ratios['shape']:.2f}, mass {ratios['mass']:.2f}")
+    ratios["mass_offline"] = (table["realistic_offline"]["mass"]["median"]
+                              / table["oracle"]["mass"]["median"])
+    print(f"realistic / oracle medians: shape {ratios['shape']:.2f}, mass {ratios['mass']:.2f}, "
+          f"mass with the offline tare {ratios['mass_offline']:.2f}")
     bench.record(summary=table, ratio_of_medians=ratios)
     bench.save()
 

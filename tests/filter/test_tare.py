@@ -26,6 +26,7 @@ import pytest
 from vtcm_jax import filter as F
 from vtcm_jax.errors import InputError
 from vtcm_jax.filter import estimator as E
+from vtcm_jax.io.logs import RETREAT_GAP
 from vtcm_jax.pipelines import synthetic as S
 from vtcm_jax.sim import sensors
 
@@ -90,3 +91,29 @@ def test_approach_rejects_bad_shapes():
         F.make_observations(imgs, f, approach=np.zeros((3, 3)))
     o = F.make_observations(imgs, f + 1.0, approach=np.array([[1.0, 1.0], [np.nan, 0.0]]))
     np.testing.assert_allclose(np.asarray(o.touch), 0.0)  # NaN approach readings skipped
+
+
+def test_offline_tare_removes_a_linear_drift_and_online_keeps_it():
+    """Readings = true force + offset + drift b t (closed form): the offset interpolated between
+    the approach and the retreat (``retreat=``) recovers the true force exactly; the approach
+    alone leaves the drift, b t at step t."""
+    T, A, Q, gap = 20, 3, 3, RETREAT_GAP
+    true = np.stack([np.linspace(0.2, 0.5, T), np.full(T, -0.1)], 1)
+    off, b = np.array([0.7, -0.4]), np.array([0.01, -0.02])  # N, N per step
+    at = lambda k: off + b * np.asarray(k, float)[:, None]
+    appr, back = at(np.arange(-A, 0)), at(np.arange(T + gap, T + gap + Q))
+    imgs = np.zeros((T, 4, 4))
+    got = F.make_observations(imgs, true + at(np.arange(T)), approach=appr, retreat=back)
+    np.testing.assert_allclose(np.asarray(got.touch), true, atol=1e-5)
+    online = F.make_observations(imgs, true + at(np.arange(T)), approach=appr)
+    drift = b * (np.arange(T)[:, None] + (A + 1) / 2)
+    np.testing.assert_allclose(np.asarray(online.touch), true + drift, atol=1e-5)
+    # one window alone: its mean; NaN readings skipped; none valid: no tare
+    only = F.tare_offsets(T, None, back)
+    np.testing.assert_allclose(only, np.broadcast_to(back.mean(0), (T, 2)), atol=1e-6)
+    back_nan = np.concatenate([back, [[np.nan, np.nan]]])
+    np.testing.assert_allclose(F.tare_offsets(T, appr, back_nan),
+                               F.tare_offsets(T, appr, back), atol=1e-6)
+    assert not F.tare_offsets(T, np.full((2, 2), np.nan), None).any()
+    with pytest.raises(InputError, match="retreat"):
+        F.make_observations(imgs, true, retreat=np.zeros((3, 3)))

@@ -194,6 +194,19 @@ def test_perception_and_approach_round_trip_and_default(tmp_path):
         L.validate_interaction(a._replace(approach_forces=np.zeros((3, 3), np.float32)))
 
 
+def test_retreat_round_trips_and_older_files_read_without_it(tmp_path):
+    back = np.array([[0.2, 0.1], [np.nan, 0.0], [0.3, 0.2]], np.float32)
+    a = _inter()._replace(retreat_forces=back)
+    b = L.read_interaction(L.write_interaction(str(tmp_path / "a.h5"), a))
+    np.testing.assert_array_equal(b.retreat_forces, back)
+    with h5py.File(tmp_path / "a.h5", "a") as f:  # as a version 5 file
+        f.attrs["schema_version"] = 5
+        del f["steps/retreat_forces"]
+    assert L.read_interaction(str(tmp_path / "a.h5")).retreat_forces.shape == (0, 2)
+    with pytest.raises(InputError, match="retreat_forces contains infinite"):
+        L.validate_interaction(a._replace(retreat_forces=np.full((2, 2), np.inf, np.float32)))
+
+
 def test_robot_joints_round_trip_default_and_checks(tmp_path):
     a = _inter(T=5)._replace(robot="ur5e-panda", simulator="mujoco")
     joints = np.random.default_rng(1).normal(0, 1, (6, L.ROBOT_JOINTS)).astype(np.float32)

@@ -100,6 +100,7 @@ def test_simulate_then_estimate_with_the_demo_prior(demo, capsys):
     assert 100 < len(it.cloud) <= 2000
     assert np.median(np.linalg.norm(it.cloud[:, :2], axis=1)) < 0.06  # on the object
     assert it.approach_forces.shape == (sensors.approach_steps(it.dt), 2)
+    assert it.retreat_forces.shape == (round(sensors.RETREAT_S / it.dt), 2)
     (logs / "broken.h5").write_text("not hdf5")  # a bad file must not stop the batch
     res = d / "results.json"
     rc = main(["estimate", str(logs), "--prior", "cm", "--gp", str(out / "cmgp.json"),

@@ -214,9 +214,17 @@ def test_push_readings_open_with_a_zero_load_window_that_tares_the_offset():
     dt = 0.1
     true = jnp.tile(jnp.array([[0.8, -0.3]]), (2, 20, 1))  # [B, T, 2]
     p = S.ft300(bias_std=1.0)
-    appr, r = S.push_readings(true, jax.random.key(4), p, dt=dt)
+    appr, r, back = S.push_readings(true, jax.random.key(4), p, dt=dt)
     n0 = S.approach_steps(dt)
-    assert appr.shape == (2, n0, 2) and r.shape == (2, 20, 2)
+    assert appr.shape == (2, n0, 2) and r.shape == (2, 20, 2) and back.shape == (2, 3, 2)
+    # the retreat continues the same sensor after the push: its offset is the approach's
+    # (the drift moves it by about 0.005 N / sqrt(s) over 2.4 s, the mean of 3 readings' noise
+    # is 0.018 N), and the windows leave the push's readings as they are without them
+    np.testing.assert_allclose(np.asarray(back).mean(1), np.asarray(appr).mean(1), atol=0.08)
+    a0, r0, b0 = S.push_readings(true, jax.random.key(4), p, dt=dt, retreat_s=0.0)
+    np.testing.assert_array_equal(np.asarray(r0), np.asarray(r))
+    np.testing.assert_array_equal(np.asarray(a0), np.asarray(appr))
+    assert b0.shape == (2, 0, 2)
     off = np.asarray(appr).mean(1)  # [B, 2] the untared offsets, ~N(0, 1) N and per push
     assert np.abs(off).max() > 0.1 and not np.allclose(off[0], off[1])
     tared = np.asarray(r) - off[:, None]

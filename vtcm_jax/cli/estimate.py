@@ -28,8 +28,10 @@ depth images and 2-D forces (N, world frame, pusher on object) at the logged dt 
 initial views are the raw whole-scene images (/initial_views.perception = realistic, what
 `vtcm simulate` writes by default) is segmented again here (RANSAC table plane, the object's
 voxel cluster; its stray points are EMS's outliers); an oracle log's cloud is used as it is.
-Forces are tared by the mean of the log's zero-load approach readings (/steps/approach_forces)
-when it has them.
+Forces are tared by the log's zero-load readings: the offset is interpolated between the mean
+of the approach before contact (/steps/approach_forces) and that of the retreat after the push
+(/steps/retreat_forces), or is the mean of whichever the log has (a log made before schema
+version 6 has no retreat).
 
 --prior: flat   the paper's N(0.5 kg, (0.25 kg)^2)
          cm     the CM-GP dataset written by `vtcm demo` (DEMO_OUT/cmgp.json, see --gp)

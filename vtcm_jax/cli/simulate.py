@@ -36,8 +36,9 @@ finger pad parked where its approach starts) read by a ZED 2i-like stereo model 
 growing with Z^2, holes, flying pixels; vtcm_jax.sim.sensors); the log's /initial_views/depth
 holds these raw images and /initial_views/cloud their segmentation (vtcm estimate segments the
 raw views again). --perception oracle logs the object's pixels only. Forces (default ft300): a
-Robotiq FT 300-S model read after a 0.3 s zero-load approach, logged untared with the approach
-readings in /steps/approach_forces (the filter subtracts their mean).
+Robotiq FT 300-S model read after a 0.3 s zero-load approach and before a 0.3 s zero-load
+retreat, logged untared with the readings of both windows in /steps/approach_forces and
+/steps/retreat_forces (vtcm estimate interpolates the offset between their means).
 
 Pushes: the object starts at the table centre with a seeded random yaw; each push starts on the
 footprint boundary and is aimed at (or within 15 deg of) the centre; speed 0.025 m/s, 5 s, force
@@ -75,9 +76,10 @@ def register(subparsers) -> None:
                    help="std of extra white force noise on top of the sensor model, N per "
                         "reading (default 0)")
     p.add_argument("--force-sensor", default="ft300", choices=("ft300", "ideal"),
-                   help="ft300: the Robotiq FT 300-S model after a 0.3 s zero-load approach "
-                        "(logged in /steps/approach_forces, the tare window; default); ideal: "
-                        "the servo force plus --force-noise")
+                   help="ft300: the Robotiq FT 300-S model between a 0.3 s zero-load approach "
+                        "and a 0.3 s zero-load retreat (logged in /steps/approach_forces and "
+                        "/steps/retreat_forces, the tare windows; default); ideal: the servo "
+                        "force plus --force-noise")
     p.add_argument("--depth-noise", type=float, default=0.0, metavar="M",
                    help="std of Gaussian depth noise of the push images (and of the oracle "
                         "views), m (default 0)")

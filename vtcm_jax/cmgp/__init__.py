@@ -21,6 +21,7 @@ from vtcm_jax.cmgp.gp import DEFAULT_BOUNDS as DEFAULT_BOUNDS
 from vtcm_jax.cmgp.gp import DEFAULT_HYPERPRIOR as DEFAULT_HYPERPRIOR
 from vtcm_jax.cmgp.gp import FEATURE_SCALE as FEATURE_SCALE
 from vtcm_jax.cmgp.gp import GRAD_TOL as GRAD_TOL
+from vtcm_jax.cmgp.gp import LEARN_MEAN_HYPERPRIOR as LEARN_MEAN_HYPERPRIOR
 from vtcm_jax.cmgp.gp import LEARN_MEAN_SPLIT as LEARN_MEAN_SPLIT
 from vtcm_jax.cmgp.gp import LENGTH_MIN as LENGTH_MIN
 from vtcm_jax.cmgp.gp import LOG_HYPERPRIOR as LOG_HYPERPRIOR

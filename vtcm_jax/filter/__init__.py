@@ -33,6 +33,7 @@ from vtcm_jax.filter.dual import make_prior as make_prior
 from vtcm_jax.filter.dual import prior_belief as prior_belief
 from vtcm_jax.filter.dual import run as run
 from vtcm_jax.filter.dual import run_batch as run_batch
+from vtcm_jax.filter.dual import tare_offsets as tare_offsets
 from vtcm_jax.filter.dual import ukf_update as ukf_update
 from vtcm_jax.filter.estimator import InteractionModel as InteractionModel
 from vtcm_jax.filter.estimator import estimate as estimate

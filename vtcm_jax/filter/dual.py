@@ -60,6 +60,7 @@ import numpy as np
 from vtcm_jax.errors import InputError, as_finite_array
 from vtcm_jax.filter import observation
 from vtcm_jax.geometry.rotations import wrap_angle
+from vtcm_jax.io.logs import RETREAT_GAP
 
 POSE_DIM = 3
 THETA = 2  # index of theta in the state
@@ -495,7 +496,42 @@ def make_prior(pose0, mass_mean, mass_var, *, pose_var=POSE_VAR) -> Belief:
     return prior_belief(jnp.asarray(pose0, jnp.float32), mm, mv, pose_var=tuple(pv.tolist()))
 
 
-def make_observations(images, forces, *, approach=None, occluded=None,
+def _window_mean(readings, name):
+    """Mean ``[2]`` of the valid rows of a zero-load window ``[A, 2]`` (None if none)."""
+    if readings is None:
+        return None
+    r = np.asarray(readings, dtype=np.float32)
+    if r.ndim != 2 or r.shape[1] != 2:
+        raise InputError(f"{name}: expected shape [A, 2], got {r.shape}")
+    if np.isinf(r).any():
+        raise InputError(f"{name}: readings contain infinite values")
+    ok = ~np.isnan(r).any(axis=1)
+    return (r[ok].mean(axis=0), np.flatnonzero(ok).mean()) if ok.any() else None
+
+
+def tare_offsets(steps: int, approach=None, retreat=None, gap: int = RETREAT_GAP):
+    """The sensor offset ``[steps, 2]`` (N) at each push reading, from zero-load windows: the
+    mean of ``approach [A, 2]`` (readings of periods ``-A..-1``) alone, constant (online: all
+    that exists during the push); with ``retreat [Q, 2]`` (periods ``steps + gap + q``) too,
+    the line through the two windows' means at their mean periods (offline: the offset's
+    linear drift removed, and the error of either mean halved in variance). One window alone:
+    its mean. None (no valid reading in either): zeros. NaN readings are skipped."""
+    a = _window_mean(approach, "approach")
+    b = _window_mean(retreat, "retreat")
+    if a is not None and approach is not None:
+        a = (a[0], a[1] - len(approach))  # period of the approach's mean reading
+    if b is not None:
+        b = (b[0], b[1] + steps + gap)
+    if a is None and b is None:
+        return np.zeros((steps, 2), np.float32)
+    if a is None or b is None:
+        return np.broadcast_to((a or b)[0], (steps, 2)).astype(np.float32)
+    k = np.arange(steps, dtype=np.float64)[:, None]
+    w = (k - a[1]) / (b[1] - a[1])
+    return ((1.0 - w) * a[0] + w * b[0]).astype(np.float32)
+
+
+def make_observations(images, forces, *, approach=None, retreat=None, occluded=None,
                       image_size: int | None = None) -> Observations:
     """Validate and pack one interaction's observations.
 
@@ -504,9 +540,11 @@ def make_observations(images, forces, *, approach=None, occluded=None,
     contact (:data:`vtcm_jax.sim.sensors.APPROACH_S`); their mean (NaN readings skipped) is the
     sensor's offset, subtracted from ``forces`` (the tare), so a biased sensor does not bias the
     mass. ``None``, or ``A = 0``: ``forces`` are used as they are (already tared, or a log
-    without the window). ``occluded [T, H, W]`` (bool, optional; e.g.
-    :func:`vtcm_jax.filter.observation.occlusion_masks`): pixels the pusher covers, masked out
-    of the likelihood; ``vision_valid`` is then per pixel, ``[T, H W]``.
+    without the window). ``retreat [Q, 2]`` (N, optional): the readings without load after the push
+    (:data:`vtcm_jax.io.logs.RETREAT_GAP`); with it the offset is interpolated between the two
+    windows (:func:`tare_offsets`, the offline tare: only once the push is over). ``occluded [T, H,
+    W]`` (bool, optional; e.g. :func:`vtcm_jax.filter.observation.occlusion_masks`): pixels the
+    pusher covers, masked out of the likelihood; ``vision_valid`` is then per pixel, ``[T, H W]``.
     A frame
     or reading containing NaN is masked out (documented missing-data handling: that step uses
     the prediction alone for that modality); infinities, wrong shapes, mismatched lengths, or no
@@ -531,15 +569,7 @@ def make_observations(images, forces, *, approach=None, occluded=None,
         raise InputError("observations: no time steps")
     if np.isinf(images).any() or np.isinf(forces).any():
         raise InputError("observations contain infinite values")
-    if approach is not None:
-        approach = np.asarray(approach, dtype=np.float32)
-        if approach.ndim != 2 or approach.shape[1] != 2:
-            raise InputError(f"approach: expected shape [A, 2], got {approach.shape}")
-        if np.isinf(approach).any():
-            raise InputError("approach: readings contain infinite values")
-        ok = ~np.isnan(approach).any(axis=1)
-        if ok.any():
-            forces = forces - approach[ok].mean(axis=0)
+    forces = forces - tare_offsets(len(forces), approach, retreat)
     v_ok = ~np.isnan(images).reshape(len(images), -1).any(axis=1)
     t_ok = ~np.isnan(forces).any(axis=1)
     if not t_ok.any():

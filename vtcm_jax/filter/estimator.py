@@ -77,16 +77,19 @@ def models_from_logs(inters, betas, pose0, clouds, cloud_masks, *,
         jax.tree.map(lambda *a: np.stack(a), *cams))
 
 
-def observations_from_log(it, *, occlusion: bool = True) -> F.Observations:
+def observations_from_log(it, *, occlusion: bool = True, offline: bool = False) -> F.Observations:
     """The filter's :class:`Observations` of one logged push (:class:`vtcm_jax.io.logs.
-    Interaction`): its images and forces, tared by its approach window, with the pixels the
-    pad and finger cover masked out (``occlusion``; False: every pixel counts, the ablation).
+    Interaction`): its images and forces, tared by its approach window (``offline``: and its
+    retreat window, the offset interpolated between them; for re-estimation after the push,
+    not for beliefs reported during it), with the pixels the pad and finger cover masked out
+    (``occlusion``; False: every pixel counts, the ablation).
     """
-    return jax.tree.map(lambda a: a[0], observations_from_logs([it], occlusion=occlusion))
+    return jax.tree.map(lambda a: a[0], observations_from_logs([it], occlusion=occlusion,
+                                                               offline=offline))
 
 
-def observations_from_logs(inters, *, occlusion: bool = True,
-                           more_occluded=None) -> F.Observations:
+def observations_from_logs(inters, *, occlusion: bool = True, more_occluded=None,
+                           offline: bool = False) -> F.Observations:
     """:func:`observations_from_log` of logged pushes of one step count and image size, stacked
     on axis 0; the occlusion masks of all of them come from one compiled call.
     ``more_occluded``: per log, ``None`` or further occluded pixels ``[T, H, W]`` (bool), e.g.
@@ -102,7 +105,8 @@ def observations_from_logs(inters, *, occlusion: bool = True,
     if more_occluded is not None:
         occluded = [m if o is None else (o if m is None else o | np.asarray(m, bool))
                     for o, m in zip(occluded, more_occluded, strict=True)]
-    obs = [F.make_observations(it.images, it.forces, approach=it.approach_forces, occluded=o)
+    obs = [F.make_observations(it.images, it.forces, approach=it.approach_forces,
+                               retreat=it.retreat_forces if offline else None, occluded=o)
            for it, o in zip(inters, occluded, strict=True)]
     return jax.tree.map(lambda *a: np.stack(a), *obs)
 

@@ -40,6 +40,7 @@ from vtcm_jax.io.logs import FIELDS as FIELDS
 from vtcm_jax.io.logs import MAX_FORCE as MAX_FORCE
 from vtcm_jax.io.logs import PERCEPTION as PERCEPTION
 from vtcm_jax.io.logs import READABLE_VERSIONS as READABLE_VERSIONS
+from vtcm_jax.io.logs import RETREAT_GAP as RETREAT_GAP
 from vtcm_jax.io.logs import ROBOT_JOINTS as ROBOT_JOINTS
 from vtcm_jax.io.logs import ROBOTS as ROBOTS
 from vtcm_jax.io.logs import SCHEMA_VERSION as SCHEMA_VERSION

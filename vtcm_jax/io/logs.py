@@ -1,4 +1,4 @@
-"""Logged interactions: one HDF5 file per push (h5py), schema version 5 (versions 1-4 still read).
+"""Logged interactions: one HDF5 file per push (h5py), schema version 6 (versions 1-5 still read).
 
 The schema is one table, :data:`FIELDS` (and :data:`CAMERA_FIELDS`, repeated for each camera of
 :data:`CAMERA_NAMES`): every field's HDF5 location, shape, dtype, unit, whether NaN is allowed,
@@ -8,8 +8,9 @@ writer (:func:`write_interaction`), the reader (:func:`read_interaction`), the v
 
 Conventions: units m, kg, N, s, rad; world frame: table z = 0, z up. A location ``/g/name`` is a
 dataset, ``/g.name`` an attribute of group ``/g`` (``/.name``: of the root). Shapes use ``T``
-(steps, >= 1), ``N`` (cloud points), ``A`` (approach readings, >= 0), ``VH x VW`` (the initial
-views' size, from ``/cameras/view0``) and ``OH x OW`` (the observation camera's). NaN is allowed
+(steps, >= 1), ``N`` (cloud points), ``A`` (approach readings, >= 0), ``Q`` (retreat readings, >=
+0), ``VH x VW`` (the initial views' size, from ``/cameras/view0``) and ``OH x OW`` (the observation
+camera's). NaN is allowed
 only where the table says so: a NaN image frame or force reading is masked out by the filter
 (:func:`vtcm_jax.filter.make_observations`; at least one reading must remain), NaN depth is "no
 return", and NaN ground truth (mass, shape, poses) means unknown (a real robot's log). Infinite
@@ -27,7 +28,11 @@ the sensor offset the filter subtracts from ``forces`` (the tare,
 which the pixels the arm covers in the push images are masked
 (:func:`vtcm_jax.sim.robots.arm_masks`); older files read with none. Version 5 adds
 ``settings``, the ``vtcm simulate`` settings that made the file (JSON), which a resumed run
-compares with its own; older files read with none.
+compares with its own; older files read with none. Version 6 adds ``retreat_forces``, the
+force sensor's raw readings once the pad has left the object after the push (reading ``q`` is
+that of period ``T + RETREAT_GAP + q``, the settling readings between are not logged): with the
+approach window it brackets the push, and the offset interpolated between the two is the
+offline tare (``make_observations(..., retreat=)``); older files read with none.
 
 :func:`write_interaction` writes atomically (:func:`vtcm_jax.io.files.atomic_write`), so an
 interrupted write leaves no file. :func:`read_interaction` checks every field and raises
@@ -48,8 +53,9 @@ from vtcm_jax.errors import InputError
 from vtcm_jax.geometry.camera import make_camera
 from vtcm_jax.io.files import atomic_write
 
-SCHEMA_VERSION = 5
-READABLE_VERSIONS = (1, 2, 3, 4, 5)
+SCHEMA_VERSION = 6
+READABLE_VERSIONS = (1, 2, 3, 4, 5, 6)
+RETREAT_GAP = 1  # settling readings between the last push reading and the first retreat one
 PERCEPTION = ("oracle", "realistic")  # what view_depth holds (version 3)
 CAMERA_NAMES = ("view0", "view1", "view2", "observation")
 DEFAULT_PUSHER_RADIUS = 0.005  # m, the simulated finger pad (vtcm_jax.sim.scene.PUSHER_RADIUS)
@@ -143,6 +149,11 @@ FIELDS = (
       "force readings of the zero-load approach before contact, period dt (A may be 0: no "
       "window); their mean is the tare offset (version 3); NaN reading: skipped",
       f"maxabs:{MAX_FORCE:g}", nan=True, required=False, default=np.zeros((0, 2), np.float32)),
+    F("retreat_forces", "/steps/retreat_forces", ("Q", 2), "f4", "N",
+      "force readings without load after the push, period dt, the first RETREAT_GAP = 1 period "
+      "after the last push reading (Q may be 0: no window); with approach_forces, the offline "
+      "tare (version 6); NaN reading: skipped", f"maxabs:{MAX_FORCE:g}", nan=True,
+      required=False, default=np.zeros((0, 2), np.float32)),
     F("time", "/steps/time", ("T",), "f4", "s", "time stamps t_{k+1} = (k + 1) dt"),
     F("pusher", "/steps/pusher", ("T+1", 3), "f4", "m", "pusher position (world)"),
     F("robot_joints", "/steps/robot_joints", ("R", "J"), "f4", "rad",
@@ -242,6 +253,7 @@ class Interaction(NamedTuple):
     created_by: str = "vtcm_jax"
     perception: str = "oracle"  # "oracle" | "realistic": what view_depth holds
     approach_forces: np.ndarray = np.zeros((0, 2), np.float32)  # [A, 2] zero-load readings, N
+    retreat_forces: np.ndarray = np.zeros((0, 2), np.float32)  # [Q, 2] zero-load after, N
     finger_length: float = 0.0  # m, the finger seen above the pad (0: the pad alone)
     robot_joints: np.ndarray = np.zeros((0, 0), np.float32)  # [T+1, J] rad; 0 x 0: no robot
     settings: str = ""  # JSON of the vtcm simulate settings that made the file ("": unknown)

@@ -80,6 +80,9 @@ class Prepared(NamedTuple):
     fits: object  # batched SuperquadricFit
     true_poses: np.ndarray  # [n, T+1, 3]
     dt: float
+    # the observations tared offline, the offset interpolated between the approach and the
+    # retreat (for estimates made after the push; ``data`` holds the online tare), or None
+    offline_obs: object = None
 
 
 WAIT_R = 0.12  # m, the pad waits this far from the table centre while the views are taken
@@ -223,7 +226,9 @@ def prepare(specs, *, seed: int = 0, n_points: int = 2048, sigma_force: float = 
         records[p.obj] = inter
     models = models_from_logs(records, betas, fit_pose, seen.cloud, seen.cloud_mask)
     obss = jax.tree.map(jnp.asarray, F.observations_from_logs(records))
+    offline = (jax.tree.map(jnp.asarray, F.observations_from_logs(records, offline=True))
+               if sensor is not None else None)
     data = LoopData(jnp.asarray(betas), jnp.asarray([s.mass for s in specs], jnp.float32),
                     models, obss, jnp.asarray(fit_pose))
     return Prepared(data, seen.names, seen.fits,
-                    np.stack([it.poses for it in records]), float(records[0].dt))
+                    np.stack([it.poses for it in records]), float(records[0].dt), offline)

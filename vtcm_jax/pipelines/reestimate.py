@@ -217,7 +217,8 @@ def build_inputs(
     # a robot log's arm hides part of the object: its pixels, from the joint path, are masked
     arm = [robots.arm_masks(it.robot_joints[1:], it.cameras["observation"].to_camera())
            if np.asarray(it.robot_joints).size else None for it in inters]
-    obss = F.observations_from_logs(inters, more_occluded=arm)
+    # re-estimation comes after the push: the offset is interpolated between both windows
+    obss = F.observations_from_logs(inters, more_occluded=arm, offline=True)
     priors = stack([F.make_prior(p0, m, v) for p0, m, v in zip(pose0, mean, var, strict=True)])
     return jax.tree.map(jnp.asarray, priors), jax.tree.map(jnp.asarray, obss), models, betas
 

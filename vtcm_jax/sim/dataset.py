@@ -92,7 +92,8 @@ def run_pushes(specs, pushes: list[Push], *, key, duration=5.0, dt=rollout.DT, s
     (:func:`vtcm_jax.shape.segmentation.object_cloud`, outliers kept). ``"oracle"`` (the
     ablation): object pixels only, Gaussian ``sigma_depth`` noise on the cloud.
     ``force_sensor``: the force sensor's parameters (e.g. :func:`vtcm_jax.sim.sensors.ft300`):
-    each push starts with the zero-load approach, logged in ``approach_forces``, and the
+    each push starts with the zero-load approach, logged in ``approach_forces``, ends with the
+    zero-load retreat, logged in ``retreat_forces``, and the
     readings (untared) get ``sigma_force`` N of extra white noise; ``None``: the servo force
     plus ``sigma_force`` white noise, no approach window.
 
@@ -147,10 +148,10 @@ def run_pushes(specs, pushes: list[Push], *, key, duration=5.0, dt=rollout.DT, s
                 res = robot_mjx.push_batch(group, pb, duration=duration, dt=dt)
             k_f, k_i, k_v = jax.random.split(jax.random.fold_in(key, done - 1), 3)
             forces = res.forces
-            approach = np.zeros((batch, 0, 2), np.float32)
+            approach = retreat = np.zeros((batch, 0, 2), np.float32)
             if force_sensor is not None:
-                approach, forces = sensors.push_readings(forces, k_f, force_sensor, dt=dt,
-                                                         extra_std=sigma_force)
+                approach, forces, retreat = sensors.push_readings(forces, k_f, force_sensor,
+                                                                  dt=dt, extra_std=sigma_force)
             elif sigma_force > 0:
                 forces = forces + sigma_force * jax.random.normal(k_f, forces.shape)
             if robot == "none":
@@ -174,7 +175,7 @@ def run_pushes(specs, pushes: list[Push], *, key, duration=5.0, dt=rollout.DT, s
                     depth = np.asarray(rollout.initial_views(group, pb.obj, res.qpos[:, 0], vc))
                 imgs = np.asarray(imgs)
             res_np = jax.tree_util.tree_map(np.asarray, res)
-            forces, approach = np.asarray(forces), np.asarray(approach)
+            forces, approach, retreat = map(np.asarray, (forces, approach, retreat))
             say(f"{tag}: clouds and logs")
             for j, p in enumerate(chunk):
                 if (p.obj, p.k) in skip:
@@ -217,7 +218,8 @@ def run_pushes(specs, pushes: list[Push], *, key, duration=5.0, dt=rollout.DT, s
                     time=((np.arange(T) + 1) * dt).astype(np.float32),
                     pusher=res_np.pusher[j], pusher_radius=scene.PUSHER_RADIUS,
                     perception=perception if images and with_views else "oracle",
-                    approach_forces=approach[j], simulator="mjx", robot=robot,
+                    approach_forces=approach[j], retreat_forces=retreat[j], simulator="mjx",
+                    robot=robot,
                     robot_joints=joints)
                 yield p, inter
             if progress is not None:

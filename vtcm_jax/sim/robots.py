@@ -600,8 +600,8 @@ def run_pushes(specs, pushes, *, key, duration=5.0, dt=rollout.DT, speed=0.025,
                **_ignored):
     """As :func:`vtcm_jax.sim.dataset.run_pushes` for the robot scene: yields ``(push,
     Interaction)`` one push at a time (CPU MuJoCo, no batches; a ``batch`` keyword is
-    accepted and ignored). One scene is compiled per object. ``key`` drives the sensor noise and
-    the cloud subsampling. ``force_sensor``: as in the MJX runner (approach window logged,
+    accepted and ignored). One scene is compiled per object. ``key`` drives the sensor noise and the
+    cloud subsampling. ``force_sensor``: as in the MJX runner (approach and retreat windows logged,
     readings untared). ``perception``: ``"oracle"`` (the object's pixels only) or
     ``"realistic"``: the whole scene, arms included, at the push's first state
     (:func:`cast_views`), read by the ZED 2i stereo model and logged raw; the cloud is their
@@ -618,11 +618,11 @@ def run_pushes(specs, pushes, *, key, duration=5.0, dt=rollout.DT, speed=0.025,
         r = push(rs, p.pose0, p.contact, p.direction, speed=speed, duration=duration, dt=dt)
         key, k_f, k_i, k_v = jax.random.split(key, 4)
         forces = r.forces.astype(np.float32)
-        approach = np.zeros((0, 2), np.float32)
+        approach = retreat = np.zeros((0, 2), np.float32)
         if force_sensor is not None:
-            a, f = sensors.push_readings(forces[None], k_f, force_sensor, dt=dt,
-                                         extra_std=sigma_force)
-            approach, forces = np.asarray(a[0]), np.asarray(f[0])
+            a, f, b = sensors.push_readings(forces[None], k_f, force_sensor, dt=dt,
+                                            extra_std=sigma_force)
+            approach, forces, retreat = np.asarray(a[0]), np.asarray(f[0]), np.asarray(b[0])
         elif sigma_force > 0:
             forces = forces + sigma_force * np.asarray(jax.random.normal(k_f, forces.shape))
         obs = r.camera
@@ -660,7 +660,8 @@ def run_pushes(specs, pushes, *, key, duration=5.0, dt=rollout.DT, speed=0.025,
             duration=float(duration), dt=float(dt), images=img, forces=forces,
             time=((np.arange(T) + 1) * dt).astype(np.float32),
             pusher=r.pusher.astype(np.float32), pusher_radius=scene.PUSHER_RADIUS,
-            approach_forces=approach, simulator="mujoco", robot="ur5e-panda",
+            approach_forces=approach, retreat_forces=retreat, simulator="mujoco",
+            robot="ur5e-panda",
             perception=perception if images else "oracle",
             robot_joints=joint_path(rs, r.qpos))
         yield p, inter

@@ -50,7 +50,13 @@ arms of the paper's set-up, with the finger mounted on it:
   0.005 N / sqrt(s) (0.016 N over a 10 s push, well below the noise), both removed by the tare.
 
 A push starts as on the robot: the pad approaches for :data:`APPROACH_S` s without load
-(:func:`with_approach`), and :func:`tare` subtracts the mean reading of that window.
+(:func:`with_approach`), and :func:`tare` subtracts the mean reading of that window. It ends as
+on the robot too: the pad leaves the object, and after one settling reading
+(:data:`vtcm_jax.io.logs.RETREAT_GAP`, 15 low-pass time constants) the sensor reads
+:data:`RETREAT_S` s without load again (:func:`push_readings`). Online, during the push, only the
+approach window exists; once the push is over, the offset can be interpolated between the two
+windows (``make_observations(..., retreat=)``), which halves the variance of the offset left
+after the tare and removes the drift's linear part.
 """
 
 from __future__ import annotations
@@ -59,6 +65,8 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+
+from vtcm_jax.io.logs import RETREAT_GAP
 
 # ----------------------------------------------------------------------------- stereo depth
 
@@ -171,6 +179,7 @@ FT300_OVERSAMPLE = 10  # stream samples per 0.1 s control step (sim.rollout.DT)
 # filter's force noise (``--force-noise``) once the sensor model feeds the loop.
 FT300_STEP_NOISE_STD = (FT300_NOISE_STD**2 + FT300_LSB**2 / 12.0) ** 0.5 / FT300_OVERSAMPLE**0.5
 APPROACH_S = 0.3  # s, zero-load approach of the pad before contact (tare window)
+RETREAT_S = 0.3  # s, zero-load window after the pad has left the object (as long as the approach)
 
 
 class ForceSensorParams(NamedTuple):
@@ -191,8 +200,9 @@ def ft300(**over) -> ForceSensorParams:
     return ForceSensorParams(**{k: jnp.asarray(v, jnp.float32) for k, v in p.items()})
 
 
-def lowpass(x, dt, tau):
-    """First-order low-pass of ``x [T, ...]`` sampled at ``dt`` (s), starting at rest (0).
+def lowpass(x, dt, tau, y0=None):
+    """First-order low-pass of ``x [T, ...]`` sampled at ``dt`` (s), starting at ``y0`` (default
+    rest, 0).
 
     Exact discretisation for a zero-order-hold input: ``y_k = y_{k-1} + a (x_k - y_{k-1})``,
     ``a = 1 - exp(-dt / tau)``; a unit step at sample 0 gives ``y_k = 1 - exp(-(k+1) dt / tau)``.
@@ -204,7 +214,7 @@ def lowpass(x, dt, tau):
         y = y + a * (xk - y)
         return y, y
 
-    _, ys = jax.lax.scan(step, jnp.zeros_like(x[0]), x)
+    _, ys = jax.lax.scan(step, jnp.zeros_like(x[0]) if y0 is None else y0, x)
     return ys
 
 
@@ -214,15 +224,19 @@ def quantise(x, lsb):
     return jnp.where(lsb > 0, q * jnp.round(x / q), x)
 
 
-def force_sensor(force, key, params: ForceSensorParams, *, dt: float, oversample: int = 1):
-    """Readings ``[T, 2]`` (N) of a true force trajectory ``force [T, 2]`` (N) at period ``dt``.
+def force_sensor(force, key, params: ForceSensorParams, *, dt: float, oversample: int = 1,
+                 tail: int = 0):
+    """Readings ``[T + tail, 2]`` (N) of a true force trajectory ``force [T, 2]`` (N) at period
+    ``dt``, then of ``tail`` periods of zero force.
 
     The sensor samples ``oversample`` times per period (``dt / oversample``, e.g. 10 for the
     100 Hz stream under a 0.1 s control step), holding the true force over the period: low-pass
     (``tau``), plus offset (``N(0, bias_std^2)`` then a random walk of intensity ``drift_rw``),
     plus white noise (``noise_std``), quantised to ``lsb``. A reading is the mean of the
     period's samples (the logger averages the stream over a control step, as the simulator
-    averages the servo force over its physics steps). Write for one push; ``vmap`` batches.
+    averages the servo force over its physics steps). The tail continues the same low-pass and
+    offset from where the force ends, with its own draws, so the first ``T`` readings do not
+    depend on ``tail``. Write for one push; ``vmap`` batches.
     """
     k_b, k_w, k_n = jax.random.split(key, 3)
     T, n = force.shape[0], int(oversample)
@@ -232,7 +246,16 @@ def force_sensor(force, key, params: ForceSensorParams, *, dt: float, oversample
     steps = jnp.sqrt(h) * params.drift_rw * jax.random.normal(k_w, x.shape)
     bias = params.bias_std * jax.random.normal(k_b, (1, x.shape[1])) + jnp.cumsum(steps, 0)
     raw = quantise(y + bias + params.noise_std * jax.random.normal(k_n, x.shape), params.lsb)
-    return raw.reshape(T, n, -1).mean(1)
+    out = raw.reshape(T, n, -1).mean(1)
+    if tail <= 0:
+        return out
+    k_tw, k_tn = jax.random.split(jax.random.fold_in(key, 1))
+    xt = jnp.zeros((tail * n, x.shape[1]), x.dtype)
+    yt = lowpass(xt, h, params.tau, y0=y[-1])
+    bt = bias[-1] + jnp.cumsum(jnp.sqrt(h) * params.drift_rw * jax.random.normal(k_tw, xt.shape),
+                               0)
+    rt = quantise(yt + bt + params.noise_std * jax.random.normal(k_tn, xt.shape), params.lsb)
+    return jnp.concatenate([out, rt.reshape(tail, n, -1).mean(1)])
 
 
 def step_noise_std(params: ForceSensorParams, oversample: int):
@@ -262,19 +285,26 @@ def tare(readings, n0: int):
 
 def push_readings(force, key, params: ForceSensorParams, *, dt: float,
                   oversample: int = FT300_OVERSAMPLE, approach_s: float = APPROACH_S,
-                  extra_std: float = 0.0):
-    """What the sensor logs for a batch of pushes: ``(approach [B, n0, 2], readings [B, T, 2])``
-    (N) of the true forces ``force [B, T, 2]`` (N, period ``dt`` s), each push read by
-    :func:`force_sensor` after its zero-load approach (:func:`with_approach`, ``n0 =
-    approach_steps(dt, approach_s)``) with its own key (``key`` split over ``B``), plus optional
-    extra white noise ``extra_std`` (N per reading, e.g. ``vtcm simulate --force-noise``). The
-    readings are untared: :func:`tare`, or the filter's ``make_observations(..., approach=)``,
-    removes the offset."""
+                  retreat_s: float = RETREAT_S, extra_std: float = 0.0):
+    """What the sensor logs for a batch of pushes: ``(approach [B, n0, 2], readings [B, T, 2],
+    retreat [B, nr, 2])`` (N) of the true forces ``force [B, T, 2]`` (N, period ``dt`` s), each
+    push read by :func:`force_sensor` after its zero-load approach (:func:`with_approach`,
+    ``n0 = approach_steps(dt, approach_s)``) and before its zero-load retreat (``nr`` readings
+    of ``retreat_s``, 0 for none, after :data:`RETREAT_GAP` settling readings that are not
+    logged), with its own key (``key`` split over ``B``), plus optional extra white noise
+    ``extra_std`` (N per reading, e.g. ``vtcm simulate --force-noise``). The readings are untared:
+    :func:`tare`, or the filter's ``make_observations(..., approach=, retreat=)``, removes the
+    offset."""
     n0 = approach_steps(dt, approach_s)
+    nr = int(round(retreat_s / dt)) if retreat_s > 0 else 0
+    tail = nr + RETREAT_GAP if nr else 0
     k_s, k_x = jax.random.split(key)
     keys = jax.random.split(k_s, force.shape[0])
     one = lambda f, k: force_sensor(with_approach(f, dt, approach_s), k, params, dt=dt,
-                                    oversample=oversample)
+                                    oversample=oversample, tail=tail)
     r = jax.vmap(one)(jnp.asarray(force, jnp.float32), keys)
-    r = r + extra_std * jax.random.normal(k_x, r.shape)
-    return r[:, :n0], r[:, n0:]
+    T = force.shape[1]
+    head = r[:, :n0 + T] + extra_std * jax.random.normal(k_x, (r.shape[0], n0 + T, r.shape[2]))
+    back = r[:, n0 + T + RETREAT_GAP:]
+    back = back + extra_std * jax.random.normal(jax.random.fold_in(k_x, 1), back.shape)
+    return head[:, :n0], head[:, n0:], back
