@@ -13,17 +13,15 @@ import tempfile
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=true")
 os.environ.setdefault("MUJOCO_GL", "disable")
 # One compilation cache for the whole session, never the user's (~/.cache/vtcm_jax): made by the
-# first process (pytest itself), inherited by the xdist workers, the notebook kernels and the
-# CLI subprocesses (JAX reads JAX_COMPILATION_CACHE_DIR at import), so a program that several of
-# them compile (taking over JAX's 1 s minimum) is compiled once; removed at the end (a cold
-# cache each run, as on a fresh machine).
+# first process (pytest itself), inherited by the xdist workers and the CLI subprocesses, so a
+# program that several of them compile is compiled once; removed at the end (a cold cache each
+# run, as on a fresh machine).
 if "_VTCM_TEST_CACHE" not in os.environ:
     os.environ["_VTCM_TEST_CACHE"] = tempfile.mkdtemp(prefix="vtcm-test-cache-")
     _OWN_CACHE = os.environ["_VTCM_TEST_CACHE"]
 else:
     _OWN_CACHE = None
 os.environ["VTCM_CACHE_DIR"] = os.environ["_VTCM_TEST_CACHE"]
-os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ["_VTCM_TEST_CACHE"]
 
 from vtcm_jax.util.cpu_flags import avoid_cpu_wedge  # noqa: E402
 
