@@ -65,7 +65,7 @@ def prepared(arm: str, specs, seed: int, cache: str | None):
     if path and os.path.exists(path):
         with open(path, "rb") as f:
             return pickle.load(f)
-    prep = X.prepare(specs, seed=seed, **ARMS[arm])
+    prep = X.prepare(specs, seed=seed, offline_obs=True, **ARMS[arm])
     if path:
         os.makedirs(cache, exist_ok=True)
         with open(path + ".tmp", "wb") as f:

@@ -287,7 +287,7 @@ def _mean_var(model: Model):
     """Variance of the constant mean in normalised target units (0 when known or vague)."""
     v = model.mean_prior[1]
     ok = model.gls_mean & jnp.isfinite(v)
-    return jnp.where(ok, jnp.where(ok, v, 0.0) / model.y_std**2, 0.0)
+    return jnp.where(ok, v / model.y_std**2, 0.0)
 
 
 def _lml(model: Model, log_amp, log_length, log_noise, Xs, maskf, t):

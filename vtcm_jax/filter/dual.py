@@ -496,8 +496,9 @@ def make_prior(pose0, mass_mean, mass_var, *, pose_var=POSE_VAR) -> Belief:
     return prior_belief(jnp.asarray(pose0, jnp.float32), mm, mv, pose_var=tuple(pv.tolist()))
 
 
-def _window_mean(readings, name):
-    """Mean ``[2]`` of the valid rows of a zero-load window ``[A, 2]`` (None if none)."""
+def _window_mean(readings, name, first: int):
+    """``(mean [2], mean period)`` of the valid rows of a zero-load window ``[A, 2]`` whose first
+    reading is of period ``first`` (None if none)."""
     if readings is None:
         return None
     r = np.asarray(readings, dtype=np.float32)
@@ -506,7 +507,7 @@ def _window_mean(readings, name):
     if np.isinf(r).any():
         raise InputError(f"{name}: readings contain infinite values")
     ok = ~np.isnan(r).any(axis=1)
-    return (r[ok].mean(axis=0), np.flatnonzero(ok).mean()) if ok.any() else None
+    return (r[ok].mean(axis=0), first + np.flatnonzero(ok).mean()) if ok.any() else None
 
 
 def tare_offsets(steps: int, approach=None, retreat=None, gap: int = RETREAT_GAP):
@@ -516,12 +517,8 @@ def tare_offsets(steps: int, approach=None, retreat=None, gap: int = RETREAT_GAP
     the line through the two windows' means at their mean periods (offline: the offset's
     linear drift removed, and the error of either mean halved in variance). One window alone:
     its mean. None (no valid reading in either): zeros. NaN readings are skipped."""
-    a = _window_mean(approach, "approach")
-    b = _window_mean(retreat, "retreat")
-    if a is not None and approach is not None:
-        a = (a[0], a[1] - len(approach))  # period of the approach's mean reading
-    if b is not None:
-        b = (b[0], b[1] + steps + gap)
+    a = _window_mean(approach, "approach", -len(approach) if approach is not None else 0)
+    b = _window_mean(retreat, "retreat", steps + gap)
     if a is None and b is None:
         return np.zeros((steps, 2), np.float32)
     if a is None or b is None:

@@ -177,8 +177,10 @@ def look(specs, *, seed: int = 0, n_points: int = 2048, sigma_depth: float = 0.0
 def prepare(specs, *, seed: int = 0, n_points: int = 2048, sigma_force: float = 0.0,
             sigma_depth: float = 0.001, perception: str = "realistic",
             force_sensor: str = "ft300", push_choice: str = "stable",
-            progress=None) -> Prepared:
+            progress=None, offline_obs: bool = False) -> Prepared:
     """Look at, fit and push every object in the MJX scene; return the loop's inputs.
+    ``offline_obs``: also the observations with the offline tare (``Prepared.offline_obs``;
+    the FT 300-S sensor only), for figures of estimates made after the push.
 
     Per object: a seeded random yaw at the table centre, three initial views made into PC_0, a
     batched EMS fit of all clouds (:func:`look`), a push chosen on the fitted boundary, then
@@ -227,7 +229,7 @@ def prepare(specs, *, seed: int = 0, n_points: int = 2048, sigma_force: float = 
     models = models_from_logs(records, betas, fit_pose, seen.cloud, seen.cloud_mask)
     obss = jax.tree.map(jnp.asarray, F.observations_from_logs(records))
     offline = (jax.tree.map(jnp.asarray, F.observations_from_logs(records, offline=True))
-               if sensor is not None else None)
+               if offline_obs and sensor is not None else None)
     data = LoopData(jnp.asarray(betas), jnp.asarray([s.mass for s in specs], jnp.float32),
                     models, obss, jnp.asarray(fit_pose))
     return Prepared(data, seen.names, seen.fits,

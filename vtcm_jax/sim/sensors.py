@@ -239,23 +239,23 @@ def force_sensor(force, key, params: ForceSensorParams, *, dt: float, oversample
     depend on ``tail``. Write for one push; ``vmap`` batches.
     """
     k_b, k_w, k_n = jax.random.split(key, 3)
-    T, n = force.shape[0], int(oversample)
+    n = int(oversample)
     h = dt / n
+
+    def read(y, bias0, k_w, k_n):  # low-passed force y [m, 2] -> (readings, offset path)
+        steps = jnp.sqrt(h) * params.drift_rw * jax.random.normal(k_w, y.shape)
+        bias = bias0 + jnp.cumsum(steps, 0)
+        raw = quantise(y + bias + params.noise_std * jax.random.normal(k_n, y.shape), params.lsb)
+        return raw.reshape(-1, n, y.shape[1]).mean(1), bias
+
     x = jnp.repeat(force, n, axis=0)  # [T n, 2] zero-order hold
     y = lowpass(x, h, params.tau)
-    steps = jnp.sqrt(h) * params.drift_rw * jax.random.normal(k_w, x.shape)
-    bias = params.bias_std * jax.random.normal(k_b, (1, x.shape[1])) + jnp.cumsum(steps, 0)
-    raw = quantise(y + bias + params.noise_std * jax.random.normal(k_n, x.shape), params.lsb)
-    out = raw.reshape(T, n, -1).mean(1)
+    out, bias = read(y, params.bias_std * jax.random.normal(k_b, (1, x.shape[1])), k_w, k_n)
     if tail <= 0:
         return out
-    k_tw, k_tn = jax.random.split(jax.random.fold_in(key, 1))
-    xt = jnp.zeros((tail * n, x.shape[1]), x.dtype)
-    yt = lowpass(xt, h, params.tau, y0=y[-1])
-    bt = bias[-1] + jnp.cumsum(jnp.sqrt(h) * params.drift_rw * jax.random.normal(k_tw, xt.shape),
-                               0)
-    rt = quantise(yt + bt + params.noise_std * jax.random.normal(k_tn, xt.shape), params.lsb)
-    return jnp.concatenate([out, rt.reshape(tail, n, -1).mean(1)])
+    yt = lowpass(jnp.zeros((tail * n, x.shape[1]), x.dtype), h, params.tau, y0=y[-1])
+    back, _ = read(yt, bias[-1], *jax.random.split(jax.random.fold_in(key, 1)))
+    return jnp.concatenate([out, back])
 
 
 def step_noise_std(params: ForceSensorParams, oversample: int):
