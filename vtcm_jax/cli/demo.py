@@ -79,7 +79,7 @@ def register(subparsers) -> None:
     p.add_argument("--alpha", type=float, default=None,
                    help="surprise threshold (default: the documented sweep's choice)")
     p.add_argument("--cm-gp", default="calibrated",
-                   choices=("calibrated", "learned-mean", "plain"),
+                   choices=tuple(cmgp.MODELS),
                    help="CM-GP model: calibrated (mass in kg, the flat prior as the GP's prior, "
                         "hyperpriors; default), learned-mean (the same, also learning the "
                         "set's mean mass) or plain (the A8 model)")
@@ -151,8 +151,7 @@ def run(args) -> int:
     opts = F.FilterOptions(n_sigma=args.sigma_points, mass_update=args.mass_update)
     form = args.surprise or S.FORM
     alpha = S.ALPHA if args.alpha is None else args.alpha
-    loop_kw = dict(options=opts, capacity=cap, form=form, calibrated=args.cm_gp != "plain",
-                   learn_mean=args.cm_gp == "learned-mean")
+    loop_kw = dict(options=opts, capacity=cap, form=form, **cmgp.MODELS[args.cm_gp])
     key = jax.random.PRNGKey(args.seed)
     # the same filter key for both arms: common random numbers (pipelines.demo.run_loop)
     k_filter, k_orders = jax.random.split(key)
@@ -182,7 +181,7 @@ def run(args) -> int:
         os.path.join(args.out, "cmgp.json"),
         np.asarray(gp_s.X)[keep],
         np.asarray(gp_s.y)[keep],
-        extra={"note": "surprise CM-GP dataset from vtcm demo"},
+        extra={"note": "surprise CM-GP dataset from vtcm demo", "model": args.cm_gp},
     )
     figs = report.figures(args.out, gt, hist, flat_m, dt, gp_s, gp_all)
     print(

@@ -4,13 +4,15 @@
   kernel, log marginal likelihood, L-BFGS :func:`~vtcm_jax.cmgp.gp.refit` and
   :func:`~vtcm_jax.cmgp.gp.predict`, for use inside traced code (the lifelong loop);
 * :mod:`~vtcm_jax.cmgp.api`: the validated, compiled entry points for host code, exported here:
-  :func:`fit`, :func:`add`, :func:`refit`, :func:`predict`, :func:`log_marginal_likelihood`.
+  :func:`fit`, :func:`add`, :func:`refit`, :func:`predict`, :func:`log_marginal_likelihood`,
+  and :data:`MODELS` (the named models of the CLI).
 
 To change the kernel, edit ``_kernel`` in :mod:`vtcm_jax.cmgp.gp` (one place).
 """
 
 from vtcm_jax.cmgp import api as api
 from vtcm_jax.cmgp import gp as gp
+from vtcm_jax.cmgp.api import MODELS as MODELS
 from vtcm_jax.cmgp.api import add as add
 from vtcm_jax.cmgp.api import fit as fit
 from vtcm_jax.cmgp.api import log_marginal_likelihood as log_marginal_likelihood

@@ -29,6 +29,11 @@ _refit = jax.jit(gp.refit, static_argnames=("n_steps", "shared_length"))
 _predict = jax.jit(gp.predict, static_argnames=("include_noise",))
 _lml = jax.jit(gp.log_marginal_likelihood, static_argnames=("natural",))
 
+# the named CM-GP models of the CLI (`vtcm demo --cm-gp`, cmgp.json's "model") -> fit options
+MODELS = {"calibrated": {"calibrated": True, "learn_mean": False},
+          "learned-mean": {"calibrated": True, "learn_mean": True},
+          "plain": {"calibrated": False, "learn_mean": False}}
+
 
 def _check_mass(y, name):
     if np.any(y <= 0):
@@ -58,18 +63,19 @@ def refit(model: Model, *, key=None, bounds: Bounds = DEFAULT_BOUNDS, n_steps: i
 def fit(X, y, *, key=None, capacity: int = CAPACITY, calibrated: bool = True,
         additive: bool = False, log_mass: bool = False, shared_length: bool = False,
         bounds: Bounds = DEFAULT_BOUNDS, hyperprior: HyperPrior | None = None,
-        n_steps: int = 30) -> Model:
+        learn_mean: bool = False, n_steps: int = 30) -> Model:
     """Fit a CM-GP to shapes ``X [n, 5]`` and masses ``y [n]`` (kg); ``n <= capacity``.
 
     Deterministic without ``key`` (restart grid); ``key`` adds random restarts. See
-    :mod:`vtcm_jax.cmgp.gp` for the model (A8, A9). Raises :class:`InputError` on bad input.
+    :mod:`vtcm_jax.cmgp.gp` for the models (A8, A9, ``learn_mean``). Raises
+    :class:`InputError` on bad input.
     """
     X = as_finite_array(X, "X", shape=(None, D))
     y = _check_mass(as_finite_array(y, "y", shape=(X.shape[0],)), "y")
     if X.shape[0] > capacity:
         raise InputError(f"X: {X.shape[0]} rows exceed the capacity {capacity}")
     m = gp.empty(capacity, calibrated=calibrated, additive=additive, log_mass=log_mass,
-                 hyperprior=hyperprior)
+                 hyperprior=hyperprior, learn_mean=learn_mean)
     n = X.shape[0]
     Xp = np.zeros((capacity, D))
     Xp[:n] = X

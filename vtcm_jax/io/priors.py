@@ -24,14 +24,16 @@ FLAT = (cmgp.PRIOR_MEAN, cmgp.PRIOR_VAR)  # the paper's flat prior N(0.5, 0.25^2
 @dataclass
 class Prior:
     """A mass prior: ``kind`` is "flat", "fixed" (mean, var) or "cm" (a CM-GP, fitted on first
-    use to the dataset ``data = (X, y)``). ``source`` and ``digest`` (SHA-256 of the file) say
-    where it came from; :meth:`describe` is what the results file records."""
+    use to the dataset ``data = (X, y)`` with the named model ``gp_model``, a key of
+    :data:`vtcm_jax.cmgp.MODELS`). ``source`` and ``digest`` (SHA-256 of the file) say where it
+    came from; :meth:`describe` is what the results file records."""
 
     kind: str
     mean: float = FLAT[0]
     var: float = FLAT[1]
     gp: cmgp.Model | None = None
     data: tuple | None = field(default=None, repr=False)
+    gp_model: str = "calibrated"
     source: str = "flat"
     digest: str = ""
 
@@ -39,7 +41,7 @@ class Prior:
         if self.gp is None:
             X, y = self.data
             cap = capacity(X.shape[0], minimum=cmgp.CAPACITY)
-            self.gp = cmgp.fit(X, y, capacity=cap)
+            self.gp = cmgp.fit(X, y, capacity=cap, **cmgp.MODELS[self.gp_model])
         return self.gp
 
     def for_shapes(self, betas: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -54,13 +56,16 @@ class Prior:
         d = {"kind": self.kind}  # the file's content (sha256) counts, not where it lies
         if self.kind == "fixed":
             d.update(mean=float(self.mean), std=float(np.sqrt(self.var)))
+        if self.kind == "cm":
+            d["model"] = self.gp_model
         if self.digest:
             d["sha256"] = self.digest
         return d
 
 
 def save_gp_dataset(path: str, X, y, *, extra: dict | None = None) -> None:
-    """Write a CM-GP dataset ``{"X": [[eps1, eps2, ax, ay, az], ...], "y": [kg, ...]}`` (atomic)."""
+    """Write a CM-GP dataset ``{"X": [[eps1, eps2, ax, ay, az], ...], "y": [kg, ...]}`` (atomic);
+    ``extra`` adds fields, such as ``"model"`` (a key of :data:`vtcm_jax.cmgp.MODELS`)."""
     doc = {"X": np.asarray(X, float).tolist(), "y": np.asarray(y, float).tolist()}
     doc.update(extra or {})
     write_json_atomic(path, doc)
@@ -68,7 +73,9 @@ def save_gp_dataset(path: str, X, y, *, extra: dict | None = None) -> None:
 
 def load_prior(spec: str, *, default_gp: str) -> Prior:
     """``flat``, ``cm`` (the dataset at ``default_gp``), or a JSON file: either
-    ``{"mass_mean": kg, "mass_std": kg}`` or a CM-GP dataset ``{"X": [...], "y": [...]}``.
+    ``{"mass_mean": kg, "mass_std": kg}`` or a CM-GP dataset ``{"X": [...], "y": [...]}``, with
+    an optional ``"model"`` (:data:`vtcm_jax.cmgp.MODELS`; default "calibrated"), the CM-GP
+    model that wrote it, which the prior is fitted with.
     The file is checked now; a CM-GP is fitted on first use (:meth:`Prior.model`)."""
     if spec == "flat":
         return Prior("flat")
@@ -104,6 +111,10 @@ def load_prior(spec: str, *, default_gp: str) -> Prior:
             X, y = np.asarray(doc["X"], float), np.asarray(doc["y"], float)
         except (TypeError, ValueError):
             raise InputError(f"--prior: {path}: X and y must be numeric arrays") from None
+        model = doc.get("model", "calibrated")
+        if not isinstance(model, str) or model not in cmgp.MODELS:
+            raise InputError(f"--prior: {path}: model must be one of "
+                             f"{', '.join(cmgp.MODELS)}, got {model!r}")
         if X.size == 0:
             return Prior("flat", **src)  # an empty dataset is the flat prior (A9)
         if X.ndim != 2 or X.shape[1] != 5 or y.shape != (X.shape[0],):
@@ -111,5 +122,5 @@ def load_prior(spec: str, *, default_gp: str) -> Prior:
                              f"{list(X.shape)} and y {list(y.shape)}")
         if not (np.all(np.isfinite(X)) and np.all(np.isfinite(y))):
             raise InputError(f"--prior: {path}: X and y must be finite")
-        return Prior("cm", data=(X, y), **src)
+        return Prior("cm", data=(X, y), gp_model=model, **src)
     raise InputError(f"--prior: {path}: expected mass_mean/mass_std or X/y fields")
