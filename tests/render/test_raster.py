@@ -86,14 +86,21 @@ def test_dropped_points_leave_background():
     np.testing.assert_array_equal(np.asarray(img), 0.0)
 
 
+def _same_image(a, b):
+    """The same pixels hit, with codes equal up to float32 rounding (the vmapped and the single
+    program may round the projection's products differently on some CPUs)."""
+    a, b = np.asarray(a), np.asarray(b)
+    np.testing.assert_array_equal(a > 0, b > 0)
+    np.testing.assert_allclose(a, b, rtol=1e-6, atol=0)
+
+
 def test_render_poses_vmaps_over_sigma_points(rng):
     pts, _ = _cloud(rng)
     poses = jnp.asarray(rng.normal(0, [0.01, 0.01, 0.2], (5, 3)), jnp.float32)
     pts = jnp.asarray(pts, jnp.float32)
     batch = jax.jit(lambda p: render.render_poses(CAM, pts, jnp.zeros(3), p))(poses)
     for k in range(5):
-        np.testing.assert_array_equal(np.asarray(batch[k]),
-                                      np.asarray(hard(CAM, pts, jnp.zeros(3), poses[k])))
+        _same_image(batch[k], hard(CAM, pts, jnp.zeros(3), poses[k]))
 
 
 def test_hard_renderer_nested_vmap_and_gradient_are_safe(rng):
@@ -109,8 +116,8 @@ def test_hard_renderer_nested_vmap_and_gradient_are_safe(rng):
         imgs = np.asarray(jax.jit(f)(pts, poses))
         for b in range(2):
             for c in range(3):
-                np.testing.assert_array_equal(imgs[b, c], np.asarray(
-                    hard(CAM, pts[b], jnp.zeros(3), poses[b, c], gray=gray, encoding=enc)))
+                _same_image(imgs[b, c], hard(CAM, pts[b], jnp.zeros(3), poses[b, c], gray=gray,
+                                             encoding=enc))
     g = jax.grad(lambda q: jnp.sum(render.render_hard(CAM, pts[0], jnp.zeros(3), q)))(poses[0, 0])
     np.testing.assert_array_equal(np.asarray(g), 0.0)  # a z-buffer has no useful gradient
 

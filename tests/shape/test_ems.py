@@ -77,7 +77,9 @@ def test_batched_equals_per_cloud_and_no_recompile(dataset, batched):
         np.testing.assert_allclose(f.beta, batched.beta[i], rtol=2e-3, atol=1e-5)
         np.testing.assert_allclose(f.translation, batched.translation[i], atol=2e-5)
         np.testing.assert_allclose(f.rotation, batched.rotation[i], atol=2e-3)
-        assert int(f.iterations) == int(batched.iterations[i])
+        # float32 sums reassociate differently under vmap on some CPUs (AVX2 vs AVX-512): a fit
+        # that meets its tolerance at the margin may stop one iteration apart
+        assert abs(int(f.iterations) - int(batched.iterations[i])) <= 1
 
 
 def test_no_recompile_for_new_values_of_a_batch(dataset):
