@@ -10,7 +10,14 @@ import os
 import shutil
 import tempfile
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=true")
+# Most of the suite's programs are tiny and compile-bound: LLVM's optimisation of the CPU code is
+# turned off, which changes no IEEE semantics (XLA's own passes still run). On the 2-core CPU
+# (2026-12-21) the compile-bound study cell went from 171 to 104 s and the whole suite from 1,800
+# to 1,565 s; run-bound fixtures (the e2e demos, the robot MJX pushes) got slower. Users and
+# benchmarks keep XLA's defaults. The CLI subprocesses of the tests inherit these flags.
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=true "
+                                   "--xla_backend_optimization_level=0 "
+                                   "--xla_llvm_disable_expensive_passes=true")
 os.environ.setdefault("MUJOCO_GL", "disable")
 # One compilation cache for the whole session, never the user's (~/.cache/vtcm_jax): made by the
 # first process (pytest itself), inherited by the xdist workers and the CLI subprocesses, so a

@@ -112,7 +112,8 @@ def test_rounds_equal_one_program(dataset, batched):
     one = jax.tree.map(np.asarray, jax.jit(shape.batched_fitter())(pts, mask))
     np.testing.assert_allclose(one.beta, batched.beta[:6], rtol=2e-3, atol=1e-5)
     np.testing.assert_allclose(one.translation, batched.translation[:6], atol=2e-5)
-    np.testing.assert_array_equal(one.iterations, batched.iterations[:6])
+    # float32 reassociation (see test_batched_equals_per_cloud_and_no_recompile)
+    assert np.max(np.abs(one.iterations - batched.iterations[:6])) <= 1
 
 
 def test_second_start_only_where_poor(dataset):
