@@ -12,9 +12,9 @@ import tempfile
 
 # Most of the suite's programs are tiny and compile-bound: LLVM's optimisation of the CPU code is
 # turned off, which changes no IEEE semantics (XLA's own passes still run). On the 2-core CPU
-# (2026-12-21) the compile-bound study cell went from 171 to 104 s and the whole suite from 1,800
-# to 1,565 s; run-bound fixtures (the e2e demos, the robot MJX pushes) got slower. Users and
-# benchmarks keep XLA's defaults. The CLI subprocesses of the tests inherit these flags.
+# (2026-12-21, each run pinned to one core beside the other) the small study cell went from 171
+# to 104 s and the e2e demo fixture from 234 to 196 s; the whole suite from 1,800 to 1,565 s.
+# Users and benchmarks keep XLA's defaults. The CLI subprocesses of the tests inherit them.
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=true "
                                    "--xla_backend_optimization_level=0 "
                                    "--xla_llvm_disable_expensive_passes=true")
