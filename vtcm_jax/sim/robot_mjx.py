@@ -195,37 +195,44 @@ def push_one(group, leaves, height, pose0, contact, direction, speed, cam_pos0, 
     lam = robots.DLS_DAMPING**2 * jnp.eye(6)
     lead = f32(ids.lead[ids.ur_act])
 
+    # the settle and the push are one scan over control steps (one copy of mjx.step to compile):
+    # ``n_hold`` control steps hold the start, the first ``skip`` physics steps of them idle so
+    # that exactly SETTLE are held
+    n_hold = -(-robots.SETTLE // n_sub)
+    skip = n_hold * n_sub - robots.SETTLE
+
     def physics_step(carry, target):
         d, q_des = carry
-        x_d, v_d = target
+        x_d, v_d, live = target
         dk = mjx.com_pos(m, mjx.kinematics(m, d))  # the current state, as mj_step1
         x, R = dk.site_xpos[ids.tip], dk.site_xmat[ids.tip]
         J = _site_jacobian(m, dk, ids.tip, ids.tip_body, ids.ur_v)
         v = jnp.concatenate([v_d + robots.CART_GAIN * (x_d - x),
                              robots.ROT_GAIN * _rot_error(R, tool_R)])
         qd = J.T @ jnp.linalg.solve(J @ J.T + lam, v)
-        q_des = q_des + qd * h
-        d = mjx.step(m, d.replace(ctrl=d.ctrl.at[ids.ur_act].set(q_des + lead * qd)))
-        return (d, q_des), (jnp.linalg.norm(x - x_d), _pad_force(ids, d))
-
-    hold = (jnp.broadcast_to(start, (robots.SETTLE, 3)), jnp.zeros((robots.SETTLE, 3)))
-    (d, q_des), _ = jax.lax.scan(physics_step, (d, q_ur), hold)
+        new = (mjx.step(m, d.replace(ctrl=d.ctrl.at[ids.ur_act].set(q_des + qd * h
+                                                                   + lead * qd))),
+               q_des + qd * h)
+        if skip:  # static: only where SETTLE is not a whole number of control steps
+            new = jax.tree.map(lambda a, b: jnp.where(live, a, b), new, (d, q_des))
+        return new, (jnp.linalg.norm(x - x_d), _pad_force(ids, new[0]))
 
     def control(carry, k):
-        t = (k * n_sub + jnp.arange(n_sub)) * h  # the path at the start of each physics step
-        path = (start + vel * t[:, None], jnp.broadcast_to(vel, (n_sub, 3)))
+        i = k * n_sub + jnp.arange(n_sub)  # physics steps from the push start (< 0: settle)
+        v = jnp.where(i[:, None] >= 0, vel, 0.0)  # the path at the start of each physics step
+        path = (start + v * (i * h)[:, None], v, i >= -robots.SETTLE)
         carry, (err, f) = jax.lax.scan(physics_step, carry, path)
         dk = mjx.kinematics(m, carry[0])
         out = (carry[0].qpos, jnp.mean(f, 0)[:2], dk.site_xpos[ids.tip], err,
                jnp.linalg.norm(dk.site_xpos[ids.cam_site] - cam0))
         return carry, out
 
-    dk0 = mjx.kinematics(m, d)
-    q0, tip0 = d.qpos, dk0.site_xpos[ids.tip]
-    _, (qs, fs, tips, errs, drift) = jax.lax.scan(control, (d, q_des), jnp.arange(steps))
-    qpos = jnp.concatenate([q0[None], qs])
+    _, (qs, fs, tips, errs, drift) = jax.lax.scan(control, (d, q_ur),
+                                                  jnp.arange(-n_hold, steps))
+    # the state after the settle, then after each control step of the push
+    qpos, pusher = qs[n_hold - 1:], tips[n_hold - 1:]
+    fs, errs, drift = fs[n_hold:], errs[n_hold:], drift[n_hold:]
     poses = qpos[:, ids.obj_q[np.array([0, 1, 3])]]
-    pusher = jnp.concatenate([tip0[None], tips])
     return (poses, fs, pusher, qpos, errs.reshape(-1), cam0, camR, jnp.max(drift),
             jnp.stack([e_pa, e_ur]))
 
