@@ -238,6 +238,7 @@ class FreePusherParams(NamedTuple):
     model: Any  # mjx.Model of the object's scene (pad spin axis set for the push)
     lead: jax.Array  # [2] servo feed-forward KV v / KP, m
     n_sub: int  # physics steps per control step (static)
+    settle: int = 0  # physics steps of the settle before the push (static; steps with k < 0)
 
 
 class FreePusherState(NamedTuple):
@@ -266,7 +267,9 @@ def free_pusher_step(params: FreePusherParams, state: FreePusherState,
     """One 0.1 s control step of the MJX free pusher, the push protocol's
     ``step(params, state, action) -> (state, output)`` (:mod:`vtcm_jax.dynamics.protocol`):
     ``n_sub`` physics steps with the servo target at ``origin + velocity t + lead`` at the end
-    of each, the force averaged over them."""
+    of each, the force averaged over them. Steps with ``state.k < 0`` are the settle before the
+    push: the servo holds ``origin``, and only the last ``params.settle`` physics steps before
+    ``t = 0`` run (the others leave the data as it is)."""
     from mujoco import mjx
 
     m = params.model
@@ -274,9 +277,14 @@ def free_pusher_step(params: FreePusherParams, state: FreePusherState,
 
     def sub(carry, j):
         d, acc = carry
-        t = (state.k * params.n_sub + j + 1) * h  # target at the end of this physics step
-        d = mjx.step(m, d.replace(ctrl=action.origin + action.velocity * t + params.lead))
-        return (d, acc + d.actuator_force[:2]), None
+        i = state.k * params.n_sub + j  # physics steps from the push start
+        t = (i + 1) * h  # target at the end of this physics step
+        ctrl = jnp.where(t > 0, action.origin + action.velocity * t + params.lead,
+                         action.origin)
+        new = mjx.step(m, d.replace(ctrl=ctrl))
+        if params.settle % params.n_sub:  # static: a settle of a part of a control step
+            new = jax.tree.map(lambda a, b: jnp.where(i >= -params.settle, a, b), new, d)
+        return (new, acc + new.actuator_force[:2]), None
 
     (d, acc), _ = jax.lax.scan(sub, (state.data, jnp.zeros(2)), jnp.arange(params.n_sub))
     return FreePusherState(d, state.k + 1), FreePusherOut(d.qpos, acc / params.n_sub)
@@ -302,20 +310,19 @@ def push_one(group: SimGroup, leaves, height, pose0, contact, direction, speed, 
     vel = direction * speed
     lead = vel * (scene.KV / scene.KP)
     d = _initial_data(group, m, pose0, start)
-
-    def settle_body(d, _):
-        return mjx.step(m, d), None
-
-    d, _ = jax.lax.scan(settle_body, d, None, length=settle)
-
-    params, action = FreePusherParams(m, lead, n_sub), FreePusherAction(start, vel)
+    # the settle and the push in one scan (one copy of mjx.step to compile): the first
+    # ``n_hold`` control steps (k < 0) are the settle
+    n_hold = -(-settle // n_sub)
+    params = FreePusherParams(m, lead, n_sub, settle)
+    action = FreePusherAction(start, vel)
 
     def control(state, _):
         state, out = free_pusher_step(params, state, action)
         return state, (out.qpos, out.force)
 
-    q0 = d.qpos
-    _, (qs, fs) = jax.lax.scan(control, FreePusherState(d, jnp.int32(0)), None, length=steps)
+    _, (qs, fs) = jax.lax.scan(control, FreePusherState(d, jnp.int32(-n_hold)), None,
+                               length=n_hold + steps)
+    q0, qs, fs = (qs[n_hold - 1] if n_hold else d.qpos), qs[n_hold:], fs[n_hold:]
     qpos = jnp.concatenate([q0[None], qs])
     poses = qpos[:, jnp.array([0, 1, 3])]  # the hinge angle is the continuous yaw
     pusher = jnp.concatenate([qpos[:, 4:6], jnp.full((steps + 1, 1), height)], -1)
