@@ -52,6 +52,8 @@ def test_gradients_match_finite_differences(data):
 def test_adam_steps_reduce_the_loss(data):
     t0 = L.to_tunables(F.default_params(sigma_touch=3.0))
     prior, obs, model, gt, keys = data
+    L.loss_and_grad(t0, *data, options=OPTS)  # a direct call's program (compiled above)
+    n0 = L.loss_and_grad._cache_size()
     t, losses = L.fit(
         t0,
         prior,
@@ -63,6 +65,7 @@ def test_adam_steps_reduce_the_loss(data):
         learning_rate=0.2,
         options=OPTS,
     )
+    assert L.loss_and_grad._cache_size() == n0  # the training loop runs that same program
     assert float(jnp.exp(t.log_sigma_touch)) < 3.0
     before = L.loss_fn(t0, *data, options=OPTS)
     after = L.loss_fn(t, *data, options=OPTS)

@@ -131,16 +131,12 @@ def fit(
     state = opt.init(t0)
     n = gt_mass.shape[0]
     t, losses = t0, []
+    # the NLL weight is passed only when used: a call without it is the program that direct
+    # calls of loss_and_grad compile (a keyword compiles another, 40 s on a 2-core CPU)
+    extra = {"nll_weight": nll_weight} if nll_weight else {}
     for i, k in enumerate(jax.random.split(key, steps)):  # optimiser steps, not hot code
         value, g = loss_and_grad(
-            t,
-            prior,
-            obs,
-            model,
-            gt_mass,
-            jax.random.split(k, n),
-            nll_weight=nll_weight,
-            options=options,
+            t, prior, obs, model, gt_mass, jax.random.split(k, n), options=options, **extra
         )
         g = jax.tree.map(lambda a: jnp.where(jnp.isfinite(a), a, 0.0), g)
         upd, state = opt.update(g, state, t)
