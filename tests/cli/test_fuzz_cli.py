@@ -29,6 +29,8 @@ from vtcm_jax.io import logs as L
 from vtcm_jax.io.files import write_json_atomic
 from vtcm_jax.util import compile_cache
 
+CACHE_AT_IMPORT = jax.config.jax_compilation_cache_dir  # before any main(argv) ran
+
 FAST = ["--chunk", "2", "--sigma-points", "8"]
 
 
@@ -484,7 +486,15 @@ def test_bad_arguments(case, argv, rc, want, absent, pool, tmp_path, capsys):
 
 def test_argument_cases_cover_the_faults():
     assert len(LOG_CASES) + len(ARG_CASES) + 3 >= 40
-    assert jax.config.jax_compilation_cache_dir is None  # main(argv) leaves JAX's config alone
+
+
+def test_main_argv_leaves_the_jax_config_alone(tmp_path, monkeypatch, capsys):
+    """Only the console script turns the persistent cache on, never main(argv) in a program."""
+    monkeypatch.setenv("VTCM_CACHE_DIR", str(tmp_path / "cache"))
+    assert main(["fit-shape", str(tmp_path / "missing.ply")]) == 2
+    assert "missing.ply" in capsys.readouterr().err
+    assert jax.config.jax_compilation_cache_dir == CACHE_AT_IMPORT  # conftest's, via the env
+    assert not (tmp_path / "cache").exists()
 
 
 # ----------------------------------------------------------------------------- small pieces
