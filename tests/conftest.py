@@ -29,9 +29,9 @@ if "_VTCM_TEST_CACHE" not in os.environ:
 else:
     _OWN_CACHE = None
 os.environ["VTCM_CACHE_DIR"] = os.environ["_VTCM_TEST_CACHE"]
-# ... used from the first compile on, by every process (the workers, the CLI subprocesses, the
-# notebook kernels), not only after a test has called the CLI: notebook 04 runs the programs
-# of tests/filter/test_learn.py, at the same sizes.
+# JAX's own settings for that cache, so that every process uses it from its first compile (the
+# workers and the notebook kernels too, where main(argv) never turns it on): e.g. notebook 04
+# runs the programs of tests/filter/test_learn.py, at the same sizes.
 os.environ["JAX_COMPILATION_CACHE_DIR"] = os.environ["_VTCM_TEST_CACHE"]
 os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"
 os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "-1"
