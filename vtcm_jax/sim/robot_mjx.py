@@ -195,11 +195,9 @@ def push_one(group, leaves, height, pose0, contact, direction, speed, cam_pos0, 
     lam = robots.DLS_DAMPING**2 * jnp.eye(6)
     lead = f32(ids.lead[ids.ur_act])
 
-    # the settle and the push are one scan over control steps (one copy of mjx.step to compile):
-    # ``n_hold`` control steps hold the start, the first ``skip`` physics steps of them idle so
-    # that exactly SETTLE are held
-    n_hold = -(-robots.SETTLE // n_sub)
-    skip = n_hold * n_sub - robots.SETTLE
+    # the settle and the push in one scan over control steps (one mjx.step to compile): the
+    # first n_hold hold the start
+    n_hold = rollout.settle_steps(robots.SETTLE, n_sub)
 
     def physics_step(carry, target):
         d, q_des = carry
@@ -213,8 +211,8 @@ def push_one(group, leaves, height, pose0, contact, direction, speed, cam_pos0, 
         new = (mjx.step(m, d.replace(ctrl=d.ctrl.at[ids.ur_act].set(q_des + qd * h
                                                                    + lead * qd))),
                q_des + qd * h)
-        if skip:  # static: only where SETTLE is not a whole number of control steps
-            new = jax.tree.map(lambda a, b: jnp.where(live, a, b), new, (d, q_des))
+        if robots.SETTLE % n_sub:  # static: a settle of a part of a control step
+            new = rollout.idle_unless(live, new, (d, q_des))
         return new, (jnp.linalg.norm(x - x_d), _pad_force(ids, new[0]))
 
     def control(carry, k):

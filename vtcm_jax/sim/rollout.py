@@ -262,6 +262,19 @@ class FreePusherOut(NamedTuple):
     force: jax.Array  # [2] mean servo force of the pad on the object over the step, N
 
 
+def settle_steps(settle: int, n_sub: int) -> int:
+    """Control steps (``k < 0``) that hold a settle of ``settle`` physics steps before a push
+    of ``n_sub`` physics steps per control step; when ``settle`` is not a whole number of
+    them, their first physics steps idle (:func:`idle_unless`)."""
+    return -(-settle // n_sub)
+
+
+def idle_unless(live, new, old):
+    """``new`` where ``live`` (a scalar), else ``old``: a physics step that leaves the data as
+    it is, so the settle and the push share one scan (one ``mjx.step`` to compile)."""
+    return jax.tree.map(lambda a, b: jnp.where(live, a, b), new, old)
+
+
 def free_pusher_step(params: FreePusherParams, state: FreePusherState,
                      action: FreePusherAction) -> tuple[FreePusherState, FreePusherOut]:
     """One 0.1 s control step of the MJX free pusher, the push protocol's
@@ -283,7 +296,7 @@ def free_pusher_step(params: FreePusherParams, state: FreePusherState,
                          action.origin)
         new = mjx.step(m, d.replace(ctrl=ctrl))
         if params.settle % params.n_sub:  # static: a settle of a part of a control step
-            new = jax.tree.map(lambda a, b: jnp.where(i >= -params.settle, a, b), new, d)
+            new = idle_unless(i >= -params.settle, new, d)
         return (new, acc + new.actuator_force[:2]), None
 
     (d, acc), _ = jax.lax.scan(sub, (state.data, jnp.zeros(2)), jnp.arange(params.n_sub))
@@ -300,8 +313,6 @@ def push_one(group: SimGroup, leaves, height, pose0, contact, direction, speed, 
     pad just touching. ``forces[k]`` is the mean servo force over the physics steps of control
     step k.
     """
-    from mujoco import mjx
-
     m = group.model(leaves)
     # the pad spins freely about the horizontal axis across the push (see scene docstring)
     axis = jnp.stack([-direction[1], direction[0], 0.0])
@@ -310,9 +321,7 @@ def push_one(group: SimGroup, leaves, height, pose0, contact, direction, speed, 
     vel = direction * speed
     lead = vel * (scene.KV / scene.KP)
     d = _initial_data(group, m, pose0, start)
-    # the settle and the push in one scan (one copy of mjx.step to compile): the first
-    # ``n_hold`` control steps (k < 0) are the settle
-    n_hold = -(-settle // n_sub)
+    n_hold = settle_steps(settle, n_sub)  # the first control steps (k < 0) are the settle
     params = FreePusherParams(m, lead, n_sub, settle)
     action = FreePusherAction(start, vel)
 
