@@ -25,7 +25,13 @@ import sys
 import tempfile
 import time
 
-import jax
+# this process only writes the logs: it must not hold the GPU memory (JAX takes 75 % of it at
+# start) that the timed `vtcm estimate` processes, started with the user's environment, need
+_PREALLOC = "XLA_PYTHON_CLIENT_PREALLOCATE"
+_USER_PREALLOC = os.environ.get(_PREALLOC)
+os.environ[_PREALLOC] = "false"
+
+import jax  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
@@ -61,6 +67,9 @@ def main(argv=None):
         b.record(kind="logs", files=a.logs, unique=len(truth.mass),
                  write_s=time.perf_counter() - t0)
         env = dict(os.environ, VTCM_CACHE_DIR=os.path.join(tmp, "cache"))
+        env.pop(_PREALLOC)
+        if _USER_PREALLOC is not None:
+            env[_PREALLOC] = _USER_PREALLOC
         env.pop("VTCM_NO_CACHE", None)
         for run in ("cold", "warm"):
             out = os.path.join(tmp, f"{run}.json")

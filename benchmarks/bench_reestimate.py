@@ -8,7 +8,8 @@ validate each
 file, one batched EMS fit of the initial clouds (table prior), host-side packing, one jitted,
 vmapped dual filter call (``estimator.estimate_batch``). The first call compiles; the second, on
 the same files, is the throughput figure (``interactions_per_s``). Stages are timed apart with the
-same functions: ``read_s`` (read_interaction + validate_cloud), ``fit_s`` (pad_clouds +
+same functions: ``read_s`` (read_interaction, in reader processes for 128+ logs, and the
+checks), ``fit_s`` (pad_clouds +
 fit_superquadrics), ``pack_s`` (build_inputs), ``filter_s`` (the compiled ``estimate_batch``) and
 ``write_s`` (the chunk's results as JSON, write_json_atomic). Logs beyond ``--unique`` are file
 copies of the first ones (writing is slow and not what is measured).
@@ -79,12 +80,11 @@ def write_logs(folder, model, obs, truth, n: int, *,
 
 def stages(b: Bench, paths, opts, params, repeats):
     """Seconds of each stage of ``reestimate._run_group`` on one chunk (warm)."""
-    from vtcm_jax.io.clouds import validate_cloud
-
-    t0 = time.perf_counter()
-    inters = [logs.read_interaction(p) for p in paths]
-    for it in inters:
-        validate_cloud(it.cloud, name="cloud")
+    t0 = time.perf_counter()  # as reestimate reads: 128+ logs in its (warm) reader processes
+    with reestimate._Reader(None, 1, len(paths)) as reader:
+        loaded = reader.read_here([(str(i), p) for i, p in enumerate(paths)])
+    inters = [reestimate._check_log(it, p, lambda msg: None)
+              for (it, _), p in zip(loaded, paths, strict=True)]
     read_s = time.perf_counter() - t0
     t0 = time.perf_counter()  # compiled by the end-to-end calls already (same call)
     pts, mask = pointcloud.pad_clouds([it.cloud for it in inters])

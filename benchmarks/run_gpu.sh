@@ -10,7 +10,8 @@
 #   bash benchmarks/run_gpu.sh 3        # part 3 (filter, sweep, UKF)
 #   bash benchmarks/run_gpu.sh quick    # tiny sizes (a smoke test of this script, e.g. on a CPU);
 #                                       # results to $BENCH_RESULTS (default /tmp/vtcm-bench-quick)
-# PYTHON selects the interpreter (default: python).
+# PYTHON selects the interpreter (default: python). Part 2's robot step reads ROBOT_SIZES
+# (default 1,30,1000) and CPU_REF (default 30), so a later call can finish the sizes one missed.
 set -uo pipefail
 cd "$(dirname "$0")"
 export PYTHONUNBUFFERED=1 BENCH_AUTOSAVE=1 MUJOCO_GL=${MUJOCO_GL:-disable}
@@ -80,7 +81,8 @@ else
   fi
   if [ "$MODE" = full ] || [ "$MODE" = 2 ]; then
     # 5. MJX robot pushes with device images at 1/30/1000, the CPU MuJoCo robot on 30 beside
-    step 330 sim_robot bench_sim.py --robot --sizes 1,30,1000 --repeats 1 --cpu-ref 30
+    step 400 sim_robot bench_sim.py --robot --sizes "${ROBOT_SIZES:-1,30,1000}" --repeats 1 \
+      --cpu-ref "${CPU_REF:-30}"
     # 6. MJX free-pusher pushes with device images at 1/30/1000
     step 200 sim bench_sim.py --sizes 1,30,1000 --repeats 1
   fi

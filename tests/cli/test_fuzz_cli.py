@@ -235,6 +235,17 @@ def test_mixed_folder_keeps_every_good_result(pool, tmp_path, capsys):
     assert stat.S_IMODE(os.stat(out).st_mode) == 0o640  # 0o666 & ~umask
 
 
+def test_log_keys_equal_the_single_keys():
+    """The batched keys (one device call) are ``log_key`` of each id, hashes above 2^31
+    included (they are uint32)."""
+    from vtcm_jax.pipelines.reestimate import id_hash, log_key, log_keys
+
+    ids = [f"box-{i}" for i in range(40)] + ["a/b/c", ""]
+    assert max(id_hash(r) for r in ids) >= 2**31
+    got = np.asarray(log_keys(5, ids))
+    np.testing.assert_array_equal(got, np.stack([np.asarray(log_key(5, r)) for r in ids]))
+
+
 def test_reader_processes_give_the_same_document(pool, tmp_path):
     """Logs read ahead in worker processes (3 chunks, a truncated file among them) give the
     document of reading them here, warnings and errors included, in the same order."""
@@ -567,3 +578,26 @@ def test_avoid_cpu_wedge_keeps_the_users_flag(monkeypatch):
     monkeypatch.delenv("XLA_FLAGS")
     avoid_cpu_wedge()
     assert os.environ["XLA_FLAGS"] == NO_WEDGE_FLAG
+
+
+def test_device_out_of_memory_is_one_line_and_other_runtime_errors_propagate(pool, capsys,
+                                                                             monkeypatch):
+    """XLA's RESOURCE_EXHAUSTED (e.g. another process holds the GPU) ends ``vtcm estimate``
+    with one error line and exit code 1; any other RuntimeError is a bug and propagates."""
+    from vtcm_jax.cli import estimate as est_cli
+
+    _, paths, _ = pool
+
+    def oom(*a, **k):
+        raise jax.errors.JaxRuntimeError("RESOURCE_EXHAUSTED: : CUDA_ERROR_OUT_OF_MEMORY")
+
+    monkeypatch.setattr(est_cli, "reestimate", oom)
+    rc, _, err = _run(capsys, ["estimate", paths[0], *FAST])
+    assert rc == 1 and "out of device memory" in _error_line(err)
+
+    def other(*a, **k):
+        raise RuntimeError("not a memory error")
+
+    monkeypatch.setattr(est_cli, "reestimate", other)
+    with pytest.raises(RuntimeError, match="not a memory error"):
+        main(["estimate", paths[0], *FAST])

@@ -205,6 +205,25 @@ def test_literal_options_run_and_stay_psd(setup):
     assert float(res.covs[3, 3, 3]) < 1e-3 * float(res.covs[0, 3, 3])
 
 
+def test_batched_priors_equal_the_single_ones_and_name_the_bad_element():
+    """``make_priors`` (host, batched) against ``make_prior`` on each element: equal float32
+    means and covariances; a bad element is named by its index."""
+    rng = np.random.default_rng(3)
+    pose0, mean, var = rng.normal(0, 0.05, (5, 3)), rng.uniform(0.1, 2, 5), rng.uniform(0.01, 1, 5)
+    got = F.make_priors(pose0, mean, var)
+    for i in range(5):
+        want = F.make_prior(pose0[i], mean[i], var[i])
+        np.testing.assert_array_equal(got.mean[i], np.asarray(want.mean))
+        np.testing.assert_array_equal(got.cov[i], np.asarray(want.cov))
+    assert got.mean.dtype == got.cov.dtype == np.float32
+    with pytest.raises(InputError, match=r"variance \[2\] must be > 0"):
+        F.make_priors(pose0, mean, np.where(np.arange(5) == 2, 0.0, var))
+    with pytest.raises(InputError, match=r"pose0 \[4\]"):
+        F.make_priors(np.where(np.arange(5)[:, None] == 4, np.nan, pose0), mean, var)
+    with pytest.raises(InputError, match="expected pose0"):
+        F.make_priors(pose0[:4], mean, var)
+
+
 def test_boundary_checks():
     with pytest.raises(InputError, match="variance"):
         F.make_prior([0, 0, 0], 0.5, 0.0)

@@ -241,3 +241,22 @@ def test_settings_round_trip_and_read_alone(tmp_path):
     bad.write_text("junk")
     with pytest.raises(InputError, match="not an HDF5 file"):
         L.read_settings(str(bad))
+
+
+def test_stack_cameras_of_records_equal_the_device_stack():
+    """A log's camera records stacked on the host equal the cameras built one by one and
+    stacked with jnp; records of two image sizes are refused."""
+    import jax
+    import jax.numpy as jnp
+
+    cams = [*camera.initial_view_cameras(), camera.observation_camera()]
+    recs = [L.CameraRecord.from_camera(c) for c in cams[:3]]
+    got = camera.stack_cameras(recs)
+    want = jax.tree.map(lambda *a: jnp.stack(a), *[r.to_camera() for r in recs])
+    assert (got.height, got.width) == (want.height, want.width)
+    jax.tree.map(lambda a, b: np.testing.assert_array_equal(a, np.asarray(b)), got, want)
+    assert isinstance(got.K, np.ndarray) and got.K.shape == (3, 3, 3)
+    nested = camera.stack_cameras([got, got])  # a batch of batches gains a leading axis
+    assert nested.K.shape == (2, 3, 3, 3)
+    with pytest.raises(InputError, match="one image size"):
+        camera.stack_cameras([recs[0], L.CameraRecord.from_camera(cams[3])])

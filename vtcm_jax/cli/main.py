@@ -137,3 +137,10 @@ def main(argv: list[str] | None = None, *, compile_cache: bool | None = None) ->
     except KeyboardInterrupt:
         sys.stderr.write("vtcm: interrupted\n")
         return 130
+    except RuntimeError as e:  # jax.errors.JaxRuntimeError: the device ran out of memory
+        if "RESOURCE_EXHAUSTED" not in str(e):
+            raise
+        sys.stderr.write("vtcm: error: out of device memory (another process may hold it; "
+                         "JAX takes 75 % of a GPU's memory at start): try a smaller --chunk, "
+                         "or XLA_PYTHON_CLIENT_PREALLOCATE=false in the other process\n")
+        return 1

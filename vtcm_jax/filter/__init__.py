@@ -30,6 +30,7 @@ from vtcm_jax.filter.dual import filter_step as filter_step
 from vtcm_jax.filter.dual import make_dual_filter as make_dual_filter
 from vtcm_jax.filter.dual import make_observations as make_observations
 from vtcm_jax.filter.dual import make_prior as make_prior
+from vtcm_jax.filter.dual import make_priors as make_priors
 from vtcm_jax.filter.dual import prior_belief as prior_belief
 from vtcm_jax.filter.dual import run as run
 from vtcm_jax.filter.dual import run_batch as run_batch

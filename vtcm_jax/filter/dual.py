@@ -496,6 +496,34 @@ def make_prior(pose0, mass_mean, mass_var, *, pose_var=POSE_VAR) -> Belief:
     return prior_belief(jnp.asarray(pose0, jnp.float32), mm, mv, pose_var=tuple(pv.tolist()))
 
 
+def make_priors(pose0, mass_mean, mass_var, *, pose_var=POSE_VAR) -> Belief:
+    """:func:`make_prior` of a batch, on the host: ``pose0 [B, 3]``, ``mass_mean [B]``,
+    ``mass_var [B]`` -> a Belief of NumPy float32 arrays ``[B, 4]``, ``[B, 4, 4]``.
+
+    Raises InputError naming the first bad element."""
+    pose0 = np.asarray(pose0, np.float64)
+    mm, mv = (np.asarray(a, np.float64).reshape(-1) for a in (mass_mean, mass_var))
+    pv = as_finite_array(pose_var, "prior pose variance", shape=(3,))
+    if pose0.ndim != 2 or pose0.shape[1] != 3 or not len(pose0) == len(mm) == len(mv):
+        raise InputError(f"priors: expected pose0 [B, 3], mass mean and variance [B]; got "
+                         f"{pose0.shape}, {mm.shape}, {mv.shape}")
+    for name, a in (("pose0", pose0), ("prior mass mean", mm), ("prior mass variance", mv)):
+        bad = ~np.isfinite(a.reshape(len(a), -1)).all(axis=1)
+        if bad.any():
+            i = int(np.flatnonzero(bad)[0])
+            raise InputError(f"{name} [{i}]: must be finite, got {a[i].tolist()}")
+    if (mv <= 0).any():
+        i = int(np.flatnonzero(mv <= 0)[0])
+        raise InputError(f"prior mass variance [{i}] must be > 0, got {mv[i]}")
+    if np.any(pv <= 0):
+        raise InputError(f"prior pose variance must be > 0, got {pv.tolist()}")
+    mean = np.concatenate([pose0, mm[:, None]], 1).astype(np.float32)
+    cov = np.zeros((len(mm), 4, 4), np.float32)
+    cov[:, np.arange(3), np.arange(3)] = pv.astype(np.float32)
+    cov[:, 3, 3] = mv
+    return Belief(mean, cov)
+
+
 def _window_mean(readings, name, first: int):
     """``(mean [2], mean period)`` of the valid rows of a zero-load window ``[A, 2]`` whose first
     reading is of period ``first`` (None if none)."""
@@ -529,7 +557,7 @@ def tare_offsets(steps: int, approach=None, retreat=None, gap: int = RETREAT_GAP
 
 
 def make_observations(images, forces, *, approach=None, retreat=None, occluded=None,
-                      image_size: int | None = None) -> Observations:
+                      image_size: int | None = None, host: bool = False) -> Observations:
     """Validate and pack one interaction's observations.
 
     ``images [T, H, W]`` (encoded, see :mod:`vtcm_jax.geometry.camera`) and ``forces [T, 2]`` (N).
@@ -545,7 +573,8 @@ def make_observations(images, forces, *, approach=None, retreat=None, occluded=N
     A frame
     or reading containing NaN is masked out (documented missing-data handling: that step uses
     the prediction alone for that modality); infinities, wrong shapes, mismatched lengths, or no
-    valid reading at all raise InputError.
+    valid reading at all raise InputError. ``host``: NumPy arrays, for packing many logs
+    without a device round trip per log.
     """
     images = np.asarray(images, dtype=np.float32)
     forces = np.asarray(forces, dtype=np.float32)
@@ -578,6 +607,6 @@ def make_observations(images, forces, *, approach=None, retreat=None, occluded=N
             raise InputError(f"occluded: expected shape {images.shape}, got {occluded.shape}")
         v_ok = v_ok[:, None] & ~occluded.reshape(len(images), -1)
     touch = np.where(t_ok[:, None], np.nan_to_num(forces), 0.0)
-    return Observations(
-        jnp.asarray(vision), jnp.asarray(touch), jnp.asarray(v_ok), jnp.asarray(t_ok)
-    )
+    obs = Observations(vision.astype(np.float32, copy=False), touch.astype(np.float32, copy=False),
+                       v_ok, t_ok)
+    return obs if host else jax.tree.map(jnp.asarray, obs)

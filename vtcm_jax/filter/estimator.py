@@ -25,7 +25,7 @@ from vtcm_jax.dynamics import push as push_model
 from vtcm_jax.dynamics.protocol import AnalyticParams, PushAction, PushState, analytic_step
 from vtcm_jax.filter import dual as F
 from vtcm_jax.filter import observation
-from vtcm_jax.geometry.camera import Camera
+from vtcm_jax.geometry.camera import Camera, stack_cameras
 from vtcm_jax.util import compile_cache
 
 
@@ -69,12 +69,11 @@ def models_from_logs(inters, betas, pose0, clouds, cloud_masks, *,
     d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
     r = f32([it.pusher_radius if pusher_radius is None else pusher_radius for it in inters])
     path = np.stack([f32(it.pusher)[:, :2] for it in inters]) + r[:, None, None] * d[:, None]
-    cams = [it.cameras["observation"].to_camera() for it in inters]
     return _pack_models(
         f32(betas), f32([it.friction for it in inters]), f32([it.mu_r for it in inters]), path,
         d * f32([it.speed for it in inters])[:, None], f32([it.dt for it in inters]),
         f32(clouds), np.asarray(cloud_masks, bool), f32(pose0),
-        jax.tree.map(lambda *a: np.stack(a), *cams))
+        stack_cameras([it.cameras["observation"] for it in inters]))
 
 
 def observations_from_log(it, *, occlusion: bool = True, offline: bool = False) -> F.Observations:
@@ -97,16 +96,16 @@ def observations_from_logs(inters, *, occlusion: bool = True, more_occluded=None
     occluded = [None] * len(inters)
     if occlusion:
         f32 = lambda xs: np.asarray(xs, np.float32)
-        cams = [it.cameras["observation"].to_camera() for it in inters]
         occluded = np.asarray(_occlusion_masks(
-            jax.tree.map(lambda *a: np.stack(a), *cams),
+            stack_cameras([it.cameras["observation"] for it in inters]),
             np.stack([f32(it.pusher)[1:] for it in inters]),
             f32([it.pusher_radius for it in inters]), f32([it.finger_length for it in inters])))
     if more_occluded is not None:
         occluded = [m if o is None else (o if m is None else o | np.asarray(m, bool))
                     for o, m in zip(occluded, more_occluded, strict=True)]
     obs = [F.make_observations(it.images, it.forces, approach=it.approach_forces,
-                               retreat=it.retreat_forces if offline else None, occluded=o)
+                               retreat=it.retreat_forces if offline else None, occluded=o,
+                               host=True)
            for it, o in zip(inters, occluded, strict=True)]
     return jax.tree.map(lambda *a: np.stack(a), *obs)
 

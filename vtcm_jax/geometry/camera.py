@@ -24,6 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vtcm_jax.errors import InputError
+
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
@@ -83,6 +85,18 @@ def make_camera(K, R_cw, t_cw, *, height: int, width: int, z_near=0.1, z_far=2.0
     """Build a :class:`Camera` from NumPy or JAX values."""
     f = lambda a: jnp.asarray(a, dtype=jnp.float32)
     return Camera(f(K), f(R_cw), f(t_cw), f(z_near), f(z_far), int(height), int(width))
+
+
+def stack_cameras(cams) -> Camera:
+    """Cameras of one image size (Camera, or anything with its fields, e.g. a log's
+    CameraRecord) as one batched Camera of NumPy float32 arrays (``K [B, 3, 3]``, ...; a
+    batched input gains a leading axis), packed on the host without a device call per camera."""
+    sizes = {(int(c.height), int(c.width)) for c in cams}
+    if len(sizes) != 1:
+        raise InputError(f"cameras: expected one image size, got {sorted(sizes)}")
+    f = lambda name: np.stack([np.asarray(getattr(c, name), np.float32) for c in cams])
+    (h, w), = sizes
+    return Camera(f("K"), f("R_cw"), f("t_cw"), f("z_near"), f("z_far"), height=h, width=w)
 
 
 def project(cam: Camera, p_world):

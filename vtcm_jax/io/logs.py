@@ -221,7 +221,6 @@ class CameraRecord(NamedTuple):
                    int(cam.height), int(cam.width))
 
     def to_camera(self):
-
         return make_camera(self.K, self.R_cw, self.t_cw, height=self.height, width=self.width,
                            z_near=self.z_near, z_far=self.z_far)
 

@@ -110,6 +110,17 @@ def log_key(seed: int, rid: str):
     return jax.random.fold_in(jax.random.PRNGKey(seed), id_hash(rid))
 
 
+def log_keys(seed: int, rids: list[str]):
+    """:func:`log_key` of many logs ``[B, 2]``, in one device call."""
+    hashes = np.array([id_hash(r) for r in rids], np.uint32)
+    return _fold_in(jax.random.PRNGKey(seed), hashes)
+
+
+@jax.jit
+def _fold_in(key, data):
+    return jax.vmap(jax.random.fold_in, (None, 0))(key, data)
+
+
 def run_settings(prior: Prior, *, seed: int, options: F.FilterOptions, params: F.FilterParams,
                  n_points: int = CLOUD_POINTS) -> dict:
     """Everything a result depends on besides the log: recorded in the results file, and a
@@ -213,13 +224,12 @@ def build_inputs(
                            for it, rid in zip(inters, ids, strict=True)), strict=True)
     models = models_from_logs(inters, betas, pose0, np.stack(clouds), np.stack(cmasks),
                               pusher_radius=pusher_radius)
-    stack = lambda xs: jax.tree.map(lambda *a: np.stack(a), *xs)
     # a robot log's arm hides part of the object: its pixels, from the joint path, are masked
     arm = [robots.arm_masks(it.robot_joints[1:], it.cameras["observation"].to_camera())
            if np.asarray(it.robot_joints).size else None for it in inters]
     # re-estimation comes after the push: the offset is interpolated between both windows
     obss = F.observations_from_logs(inters, more_occluded=arm, offline=True)
-    priors = stack([F.make_prior(p0, m, v) for p0, m, v in zip(pose0, mean, var, strict=True)])
+    priors = F.make_priors(pose0, mean, var)
     return jax.tree.map(jnp.asarray, priors), jax.tree.map(jnp.asarray, obss), models, betas
 
 
@@ -335,7 +345,9 @@ def reestimate(
                 try:
                     if err is not None:
                         raise InputError(err)
-                    k_seg = jax.random.fold_in(log_key(seed, rid), 1)  # the segmentation's key
+                    # the segmentation's key (a device call: only for the logs that need it)
+                    k_seg = (jax.random.fold_in(log_key(seed, rid), 1)
+                             if it.perception == "realistic" else None)
                     batch.append((rid, p, _check_log(it, p, warn, k_seg)))
                 except InputError as e:
                     fail(rid, p, str(e))
@@ -381,6 +393,9 @@ def _exit_with_parent(parent: int, period: float = 0.5) -> None:
     threading.Thread(target=watch, daemon=True).start()
 
 
+_POOLS: dict[int, ProcessPoolExecutor] = {}  # reader pools by size (shut down at exit)
+
+
 class _Reader:
     """Reads the logs of a chunk, ahead of the filter, in worker processes (h5py holds one
     global lock, so threads would not read in parallel). The first chunk is read in this process
@@ -398,16 +413,24 @@ class _Reader:
         return self
 
     def __exit__(self, *exc):
-        if self.pool is not None:
+        if self.pool is not None and exc[0] is not None:  # a failed run: start afresh next time
+            _POOLS.pop(self.workers, None)
             self.pool.shutdown(wait=True, cancel_futures=True)
 
     def _pool(self):
+        """The process's reader pool of this size, kept between calls: a spawned worker imports
+        the package (seconds), which a warm re-estimation should not pay again."""
         if self.pool is None:
-            import multiprocessing
+            pool = _POOLS.get(self.workers)
+            if pool is None or getattr(pool, "_broken", False):
+                import multiprocessing
 
-            self.pool = ProcessPoolExecutor(self.workers,
-                                            mp_context=multiprocessing.get_context("spawn"),
-                                            initializer=_exit_with_parent, initargs=(os.getpid(),))
+                pool = ProcessPoolExecutor(self.workers,
+                                           mp_context=multiprocessing.get_context("spawn"),
+                                           initializer=_exit_with_parent,
+                                           initargs=(os.getpid(),))
+                _POOLS[self.workers] = pool
+            self.pool = pool
         return self.pool
 
     def submit(self, items):
@@ -465,7 +488,7 @@ def _run_group(items, prior, params, options, chunk, seed, doc, fail, warn):
     fits = fit_superquadrics(pts, mask, table=True)
     pri, obs, models, betas = build_inputs(inters, fits, prior, seed=seed, ids=ids)
     n = len(inters)
-    keys = jnp.stack([log_key(seed, rid) for rid in ids])
+    keys = log_keys(seed, ids)
     batched = (pad_leading(pri, chunk), pad_leading(obs, chunk), pad_leading(models, chunk),
                pad_leading(keys, chunk))
     def fn(pri, obs, models, keys, params):  # the compiled entry point, options fixed

@@ -590,6 +590,4 @@ def views_to_cloud(depths, cams: list[cam_mod.Camera], *, n_points: int = 2000, 
     return cloud.astype(np.float32)
 
 
-def stack_cameras(cams: list[cam_mod.Camera]) -> cam_mod.Camera:
-    """Stack Cameras of one image size into one batched Camera (leading axis)."""
-    return jax.tree_util.tree_map(lambda *x: jnp.stack(x), *cams)
+stack_cameras = cam_mod.stack_cameras  # where the scenes' callers look for it
