@@ -23,6 +23,7 @@ from vtcm_jax.geometry.camera import make_camera as make_camera
 from vtcm_jax.geometry.camera import observation_camera as observation_camera
 from vtcm_jax.geometry.camera import pixel_rays as pixel_rays
 from vtcm_jax.geometry.camera import project as project
+from vtcm_jax.geometry.camera import stack_cameras as stack_cameras
 from vtcm_jax.geometry.rotations import euler_zyx as euler_zyx
 from vtcm_jax.geometry.rotations import matrix_to_euler_zyx as matrix_to_euler_zyx
 from vtcm_jax.geometry.rotations import wrap_angle as wrap_angle

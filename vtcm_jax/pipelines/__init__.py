@@ -38,6 +38,7 @@ from vtcm_jax.pipelines.reestimate import LOG_SUFFIXES as LOG_SUFFIXES
 from vtcm_jax.pipelines.reestimate import build_inputs as build_inputs
 from vtcm_jax.pipelines.reestimate import id_hash as id_hash
 from vtcm_jax.pipelines.reestimate import log_key as log_key
+from vtcm_jax.pipelines.reestimate import log_keys as log_keys
 from vtcm_jax.pipelines.reestimate import open_results as open_results
 from vtcm_jax.pipelines.reestimate import run_settings as run_settings
 from vtcm_jax.pipelines.reestimate import settings_diff as settings_diff

@@ -111,14 +111,9 @@ def log_key(seed: int, rid: str):
 
 
 def log_keys(seed: int, rids: list[str]):
-    """:func:`log_key` of many logs ``[B, 2]``, in one device call."""
+    """:func:`log_key` of many logs ``[B, 2]``: one vmapped fold, not a device call per log."""
     hashes = np.array([id_hash(r) for r in rids], np.uint32)
-    return _fold_in(jax.random.PRNGKey(seed), hashes)
-
-
-@jax.jit
-def _fold_in(key, data):
-    return jax.vmap(jax.random.fold_in, (None, 0))(key, data)
+    return jax.vmap(jax.random.fold_in, (None, 0))(jax.random.PRNGKey(seed), hashes)
 
 
 def run_settings(prior: Prior, *, seed: int, options: F.FilterOptions, params: F.FilterParams,
