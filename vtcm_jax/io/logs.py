@@ -452,16 +452,27 @@ def write_interaction(path: str, inter: Interaction) -> str:
 
 
 # ----------------------------------------------------------------------------- reading
-def _read_field(f, fld: Field, file: str):
-    """The raw value of ``fld`` in the open file ``f``, its default, or InputError if missing."""
-    g = f if fld.group in ("", "/") else f.get(fld.group)
+def _read_field(f, fld: Field, file: str, groups: dict | None = None):
+    """The raw value of ``fld`` in the open file ``f``, its default, or InputError if missing.
+    ``groups``: the file's groups by path, filled as they are opened (h5py resolves a path
+    anew on every lookup, about a third of the time a log takes to read)."""
+    if fld.group in ("", "/"):
+        g = f
+    elif groups is None:
+        g = f.get(fld.group)
+    else:
+        if fld.group not in groups:
+            groups[fld.group] = f.get(fld.group)
+        g = groups[fld.group]
+    missing = object()
     if fld.is_attr:
-        if g is not None and fld.key in g.attrs:
-            return g.attrs[fld.key]
+        v = missing if g is None else g.attrs.get(fld.key, missing)
+        if v is not missing:
+            return v
         what = f"attribute {fld.where}"
     else:
-        if g is not None and fld.key in g:
-            ds = g[fld.key]
+        ds = None if g is None else g.get(fld.key)  # one lookup, not `in` and then `[]`
+        if ds is not None:
             if not hasattr(ds, "shape"):
                 raise InputError(f"{file}: {fld.where} is a group, expected a dataset")
             return ds[()]
@@ -521,7 +532,8 @@ def _read_open(f, path: str) -> Interaction:
                 *(f"/cameras/{n}" for n in CAMERA_NAMES)):
         if grp not in f:
             raise InputError(f"{path}: missing group {grp}")
-    return _collect(lambda fld, cam: _read_field(f, fld, path), path)
+    groups: dict = {}
+    return _collect(lambda fld, cam: _read_field(f, fld, path, groups), path)
 
 
 def _check_version(f, path: str) -> None:
