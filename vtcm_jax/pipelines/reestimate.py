@@ -350,7 +350,8 @@ def reestimate(
             for b in batch:  # same step count and image size share one program
                 groups.setdefault((b[2].images.shape, b[2].forces.shape), []).append(b)
             for group in groups.values():
-                _run_group(group, prior, params, options, chunk, seed, doc, fail, warn)
+                _run_group(group, prior, params, options, chunk, seed, doc, fail, warn,
+                           whole=len(chunks) > 1)
             if out:  # written while the next chunk runs; results are never changed once in
                 if written is not None:
                     written.result()
@@ -474,15 +475,20 @@ def _health(res, i: int) -> dict:
     return h
 
 
-def _run_group(items, prior, params, options, chunk, seed, doc, fail, warn):
-    inters = [it for _, _, it in items]
-    ids = [rid for rid, _, _ in items]
-    # the chunk's real clouds only: the fit subsamples them and compiles per size bucket
+def _run_group(items, prior, params, options, chunk, seed, doc, fail, warn, whole=False):
+    """Fit, pack and filter one group of a chunk and record its results in ``doc``.
+    ``whole``: a run of several chunks, where the fit and the packing of a smaller group (the
+    last chunk) are padded to the chunk size with copies of its first log, so that they reuse
+    the programs of the full chunks instead of compiling their own (at most a chunk of extra
+    work per group); otherwise only the group's real clouds are fitted."""
+    n = len(items)
+    pad = [items[0]] * (chunk - n if whole else 0)
+    inters = [it for _, _, it in items + pad]
+    ids = [rid for rid, _, _ in items + pad]
     pts, mask = pad_clouds([it.cloud for it in inters])
     # the schema puts the table at z = 0 and every logged object rests on it
     fits = fit_superquadrics(pts, mask, table=True)
     pri, obs, models, betas = build_inputs(inters, fits, prior, seed=seed, ids=ids)
-    n = len(inters)
     keys = log_keys(seed, ids)
     batched = (pad_leading(pri, chunk), pad_leading(obs, chunk), pad_leading(models, chunk),
                pad_leading(keys, chunk))
