@@ -27,9 +27,8 @@ import time
 
 # this process only writes the logs: it must not hold the GPU memory (JAX takes 75 % of it at
 # start) that the timed `vtcm estimate` processes, started with the user's environment, need
-_PREALLOC = "XLA_PYTHON_CLIENT_PREALLOCATE"
-_USER_PREALLOC = os.environ.get(_PREALLOC)
-os.environ[_PREALLOC] = "false"
+_USER_ENV = dict(os.environ)  # what the timed processes get
+os.environ["XLA_PYTHON_CLIENT_PREALLOCATE"] = "false"
 
 import jax  # noqa: E402
 
@@ -66,10 +65,7 @@ def main(argv=None):
         write_logs(logdir, model, obs, truth, a.logs)
         b.record(kind="logs", files=a.logs, unique=len(truth.mass),
                  write_s=time.perf_counter() - t0)
-        env = dict(os.environ, VTCM_CACHE_DIR=os.path.join(tmp, "cache"))
-        env.pop(_PREALLOC)
-        if _USER_PREALLOC is not None:
-            env[_PREALLOC] = _USER_PREALLOC
+        env = dict(_USER_ENV, VTCM_CACHE_DIR=os.path.join(tmp, "cache"))
         env.pop("VTCM_NO_CACHE", None)
         for run in ("cold", "warm"):
             out = os.path.join(tmp, f"{run}.json")

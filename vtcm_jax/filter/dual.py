@@ -501,14 +501,17 @@ def make_priors(pose0, mass_mean, mass_var, *, pose_var=POSE_VAR) -> Belief:
     ``mass_var [B]`` -> a Belief of NumPy float32 arrays ``[B, 4]``, ``[B, 4, 4]``.
 
     Raises InputError naming the first bad element."""
-    pose0 = np.asarray(pose0, np.float64)
-    mm, mv = (np.asarray(a, np.float64).reshape(-1) for a in (mass_mean, mass_var))
+    try:
+        pose0 = np.asarray(pose0, np.float64)
+        mm, mv = (np.asarray(a, np.float64).reshape(-1) for a in (mass_mean, mass_var))
+    except (TypeError, ValueError) as e:
+        raise InputError(f"priors: expected numbers ({e})") from None
     pv = as_finite_array(pose_var, "prior pose variance", shape=(3,))
     if pose0.ndim != 2 or pose0.shape[1] != 3 or not len(pose0) == len(mm) == len(mv):
         raise InputError(f"priors: expected pose0 [B, 3], mass mean and variance [B]; got "
                          f"{pose0.shape}, {mm.shape}, {mv.shape}")
     for name, a in (("pose0", pose0), ("prior mass mean", mm), ("prior mass variance", mv)):
-        bad = ~np.isfinite(a.reshape(len(a), -1)).all(axis=1)
+        bad = ~np.isfinite(a).all(axis=tuple(range(1, a.ndim)))
         if bad.any():
             i = int(np.flatnonzero(bad)[0])
             raise InputError(f"{name} [{i}]: must be finite, got {a[i].tolist()}")

@@ -452,22 +452,22 @@ def write_interaction(path: str, inter: Interaction) -> str:
 
 
 # ----------------------------------------------------------------------------- reading
-def _read_field(f, fld: Field, file: str, groups: dict | None = None):
+_MISSING = object()
+
+
+def _read_field(f, fld: Field, file: str, groups: dict):
     """The raw value of ``fld`` in the open file ``f``, its default, or InputError if missing.
     ``groups``: the file's groups by path, filled as they are opened (h5py resolves a path
     anew on every lookup, about a third of the time a log takes to read)."""
     if fld.group in ("", "/"):
         g = f
-    elif groups is None:
-        g = f.get(fld.group)
     else:
         if fld.group not in groups:
             groups[fld.group] = f.get(fld.group)
         g = groups[fld.group]
-    missing = object()
     if fld.is_attr:
-        v = missing if g is None else g.attrs.get(fld.key, missing)
-        if v is not missing:
+        v = _MISSING if g is None else g.attrs.get(fld.key, _MISSING)
+        if v is not _MISSING:
             return v
         what = f"attribute {fld.where}"
     else:
@@ -502,7 +502,7 @@ def read_settings(path: str) -> str:
 
     def settings(f, path):
         _check_version(f, path)
-        return _convert(fld, _read_field(f, fld, path), path)
+        return _convert(fld, _read_field(f, fld, path, {}), path)
 
     return _with_file(path, settings)
 
