@@ -75,6 +75,35 @@ def test_scene_compiles_and_arms_hold_still(heavy):
 
 
 @needs_models
+def test_link_hulls_keep_inertia_and_sit_on_the_meshes(heavy):
+    import mujoco
+
+    spec, rs = heavy
+    full = robots.scene_spec(spec, hull_verts=None).compile()
+    m = rs.model
+    for f in ("body_mass", "body_inertia", "body_ipos", "body_iquat"):
+        np.testing.assert_array_equal(getattr(m, f), getattr(full, f), err_msg=f)
+    d, df = mujoco.MjData(m), mujoco.MjData(full)
+    mujoco.mj_kinematics(m, d)
+    mujoco.mj_kinematics(full, df)
+
+    def world(model, data, g):  # a mesh geom's vertices in the world frame, m
+        i = model.geom_dataid[g]
+        v = model.mesh_vert[model.mesh_vertadr[i]:model.mesh_vertadr[i] + model.mesh_vertnum[i]]
+        return data.geom_xpos[g] + v @ data.geom_xmat[g].reshape(3, 3).T
+
+    meshes = [g for g in range(m.ngeom)
+              if m.geom_dataid[g] >= 0 and m.geom_group[g] == robots.GROUP_ROBOT]
+    assert len(meshes) > 10
+    for g in meshes:
+        assert m.mesh_vertnum[m.geom_dataid[g]] <= robots.HULL_VERTS
+        hull, ref = world(m, d, g), world(full, df, g)
+        # every hull vertex is one of the mesh's vertices, where the full model puts it
+        gap = np.linalg.norm(hull[:, None] - ref[None], axis=-1).min(1)
+        assert gap.max() < 1e-6, mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g)
+
+
+@needs_models
 def test_controller_tracks_a_straight_line(heavy):
     spec, rs = heavy
     pose0, c, d = _centre_push(spec, phi=-np.pi / 2)

@@ -73,16 +73,8 @@ def make_group(specs: list[ObjectSpec]) -> rollout.SimGroup:
     g = rollout.make_group(specs, build=lambda s: robots.scene_spec(s, variant="mjx").compile(),
                            render_build=lambda s: robots.scene_spec(s).compile())
     g.robot = robots.RobotIds(g.mjm)
-    m = g.mjm
-    keep = {mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n) for n in ARM_IN_VIEW}
-    sub = {b for b in range(m.nbody) if any(_ancestor(m, b, k) for k in keep)}
-    robot_bodies = {int(m.geom_bodyid[i]) for i in range(m.ngeom)
-                    if m.geom_group[i] == robots.GROUP_ROBOT}
     g.arm_groups = robots.ARM_RAY_GROUPS
-    g.arm_exclude = tuple(sorted(robot_bodies - sub))
-    g.arm_triangles = int(sum(m.mesh_facenum[m.geom_dataid[i]] for i in range(m.ngeom)
-                              if m.geom_bodyid[i] in sub and m.geom_dataid[i] >= 0
-                              and m.geom_group[i] == robots.GROUP_ROBOT))
+    g.arm_exclude, g.arm_triangles = arm_in_view(g.mjm)
     from mujoco import mjx
 
     # _pad_force reads 3 force rows per contact: every contact here has condim >= 3
@@ -90,6 +82,19 @@ def make_group(specs: list[ObjectSpec]) -> rollout.SimGroup:
     if dims.size and dims.min() < 3:
         raise ValueError("the robot scene has a contact of condim < 3")
     return g
+
+
+def arm_in_view(m) -> tuple[tuple[int, ...], int]:
+    """``(bodies, triangles)`` of a compiled robot scene ``m``: the robot bodies the push
+    images' rays exclude (all but :data:`ARM_IN_VIEW` and their children) and the mesh
+    triangles of those they test."""
+    keep = {mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, n) for n in ARM_IN_VIEW}
+    sub = {b for b in range(m.nbody) if any(_ancestor(m, b, k) for k in keep)}
+    robot = [i for i in range(m.ngeom) if m.geom_group[i] == robots.GROUP_ROBOT]
+    exclude = tuple(sorted({int(m.geom_bodyid[i]) for i in robot} - sub))
+    triangles = sum(int(m.mesh_facenum[m.geom_dataid[i]]) for i in robot
+                    if m.geom_bodyid[i] in sub and m.geom_dataid[i] >= 0)
+    return exclude, triangles
 
 
 def _ancestor(m, b: int, k: int) -> bool:

@@ -38,7 +38,10 @@ Scene (built with ``mujoco.MjSpec``):
 
 Every robot geom (links and gripper; the visual-only meshes are dropped unless ``visual=True``,
 as no GL renderer uses them) has ``contype = conaffinity = 0`` and geom group ``GROUP_ROBOT`` =
-5: nothing of the robots collides. Oracle initial views' rays (groups 0-2,
+5: nothing of the robots collides. The rays see each link as the convex hull of
+``HULL_VERTS`` of its mesh's vertices (:func:`_hull_mesh`; its inertia is kept), which costs a
+quarter of robosuite's meshes on the device at an IoU of 0.98 of the robot's pixels. Oracle
+initial views' rays (groups 0-2,
 :data:`vtcm_jax.sim.scene.RAY_GROUPS`) see the object, the table and the pad, as in the MJX
 scene; realistic initial views (:func:`cast_views`) and the push images' rays also see the
 robots (:data:`ARM_RAY_GROUPS`). Before segmentation the robots' own pixels are removed from the
@@ -126,6 +129,9 @@ CART_GAIN = 10.0  # 1/s, position error feedback of the Cartesian controller
 ROT_GAIN = 10.0  # 1/s, orientation error feedback
 DLS_DAMPING = 1e-3  # damped least squares (m, rad)
 SETTLE = 20  # physics steps before the push (0.1 s)
+# vertices of each robot link's ray-cast hull (:func:`_hull_mesh`): the fewest whose robot
+# pixels keep an IoU >= 0.98 with robosuite's meshes (benchmarks/choose_hull.py, held-out objects)
+HULL_VERTS = 48
 
 
 def asset_dir() -> str:
@@ -146,7 +152,7 @@ def _absolute_meshes(spec, folder: str) -> None:
             mesh.file = os.path.join(folder, mesh.file)
 
 
-def _robot_spec(root: str, name: str, kp, *, visual: bool):
+def _robot_spec(root: str, name: str, kp, *, visual: bool, hull_verts: int | None):
     """One arm's spec: non-colliding geoms in GROUP_ROBOT, position servos, gravcomp."""
 
     path = os.path.join(root, FILES[name])
@@ -154,7 +160,7 @@ def _robot_spec(root: str, name: str, kp, *, visual: bool):
     _absolute_meshes(s, os.path.dirname(path))
     for cam in list(s.cameras):
         s.delete(cam)
-    _strip(s, visual=visual)
+    _strip(s, visual=visual, hull_verts=hull_verts)
     for b in s.bodies:
         b.gravcomp = 1.0
     for j in s.joints:
@@ -168,23 +174,62 @@ def _robot_spec(root: str, name: str, kp, *, visual: bool):
     return s
 
 
-def _strip(s, *, visual: bool) -> None:
-    """Make every geom of ``s`` non-colliding and invisible to the rays; without ``visual`` drop
-    the visual-only meshes (they serve no purpose without a GL renderer)."""
-    used = set()
+def _strip(s, *, visual: bool, hull_verts: int | None) -> None:
+    """Make every geom of ``s`` non-colliding and put it in GROUP_ROBOT; without ``visual`` drop
+    the visual-only meshes (they serve no purpose without a GL renderer). The collision meshes,
+    which the rays see, become their :func:`_hull_mesh` of ``hull_verts`` (None: as loaded)."""
+    used, hull = set(), set()
     for g in list(s.geoms):
-        if not visual and g.contype == 0 and g.conaffinity == 0 and g.meshname:
+        visual_only = g.contype == 0 and g.conaffinity == 0
+        if not visual and visual_only and g.meshname:
             s.delete(g)
             continue
         g.contype, g.conaffinity, g.group = 0, 0, GROUP_ROBOT
         if g.meshname:
             used.add(g.meshname)
+            if not visual_only:
+                hull.add(g.meshname)
     for mesh in list(s.meshes):
         if mesh.name not in used:
             s.delete(mesh)
+    if hull_verts is None:
+        return
+    # the hulls are for the rays: bodies whose inertia came from their geoms keep it
+    m = s.copy().compile()  # (a compiled spec keeps its meshes' file data)
+    for b in s.bodies:
+        if b.name != "world" and not b.explicitinertial and b.first_geom() is not None:
+            i = m.body(b.name)
+            b.explicitinertial = True
+            b.mass, b.ipos, b.iquat, b.inertia = (float(i.mass[0]), i.ipos.copy(),
+                                                  i.iquat.copy(), i.inertia.copy())
+    for mesh in s.meshes:
+        if mesh.name in hull:
+            _hull_mesh(mesh, hull_verts)
 
 
-def _gripper_spec(root: str, *, visual: bool):
+def _hull_mesh(mesh, k: int) -> None:
+    """Replace a spec mesh loaded from a file by the convex hull of at most ``k`` of its
+    vertices: qhull stopped after ``k`` vertices (``TA``), each the farthest outside the hull so
+    far, so the result lies inside the link's hull. The links are convex or nearly so; mjx.ray
+    tests every triangle of every mesh for every pixel, and this cuts the 6,074 triangles of
+    the links near the camera to 1,012 (48 vertices)."""
+    import trimesh
+    from scipy.spatial import ConvexHull
+
+    v = np.asarray(trimesh.load(mesh.file, force="mesh").vertices, np.float64)
+    v = v * np.asarray(mesh.scale, np.float64)
+    if len(v) > k:
+        v = v[ConvexHull(v, qhull_options=f"Qt TA{k - 4}").vertices]
+    h = trimesh.convex.convex_hull(v)  # outward-oriented faces
+    mesh.file = ""
+    mesh.scale = [1.0, 1.0, 1.0]
+    mesh.usernormal, mesh.userfacenormal = [], []
+    mesh.usertexcoord, mesh.userfacetexcoord = [], []
+    mesh.uservert = np.asarray(h.vertices, np.float64).ravel()
+    mesh.userface = np.asarray(h.faces, np.int32).ravel()
+
+
+def _gripper_spec(root: str, *, visual: bool, hull_verts: int | None):
 
     path = os.path.join(root, FILES["gripper"])
     with open(path) as f:
@@ -198,18 +243,19 @@ def _gripper_spec(root: str, *, visual: bool):
     for group in (s.sensors, s.actuators, s.tendons, s.joints):  # a rigid, open gripper
         for x in list(group):
             s.delete(x)
-    _strip(s, visual=visual)
+    _strip(s, visual=visual, hull_verts=hull_verts)
     for b in s.bodies:
         b.gravcomp = 1.0
     return s
 
 
 def scene_spec(obj: ObjectSpec, *, mu_r: float = scene.MU_R, visual: bool = False,
-               variant: str = "mujoco"):
+               variant: str = "mujoco", hull_verts: int | None = HULL_VERTS):
     """The robot scene's ``mujoco.MjSpec`` for ``obj`` (module docstring); ``variant`` of the
     object's scene (:func:`vtcm_jax.sim.scene.scene_xml`): ``"mujoco"`` (the true shape; CPU
     MuJoCo) or ``"mjx"`` (the shared contact geometry). Both stand on the torsion support, the
-    ellipsoidal limit surface of the MJX scene (see :mod:`vtcm_jax.sim.scene`)."""
+    ellipsoidal limit surface of the MJX scene (see :mod:`vtcm_jax.sim.scene`). ``hull_verts``:
+    the robots' ray-cast link meshes as hulls of this many vertices (None: robosuite's meshes)."""
     root = asset_dir()
     s = mujoco.MjSpec.from_string(scene.scene_xml(obj, mu_r=mu_r, variant=variant,
                                                   support="torsion"))
@@ -218,8 +264,8 @@ def scene_spec(obj: ObjectSpec, *, mu_r: float = scene.MU_R, visual: bool = Fals
     s.delete(s.body("pusher"))
     s.delete(s.camera("observation"))
 
-    ur = _robot_spec(root, "ur5e", UR5E_KP, visual=visual)
-    grip = _gripper_spec(root, visual=visual)
+    ur = _robot_spec(root, "ur5e", UR5E_KP, visual=visual, hull_verts=hull_verts)
+    grip = _gripper_spec(root, visual=visual, hull_verts=hull_verts)
     flange = ur.body("right_hand").add_frame()
     flange.attach_body(grip.body("robotiq_85_adapter_link"), "gripper/", "")
     eef = ur.body("gripper/eef")
@@ -233,7 +279,7 @@ def scene_spec(obj: ObjectSpec, *, mu_r: float = scene.MU_R, visual: bool = Fals
     pad.explicitinertial = True
     pad.mass, pad.inertia = PAD_MASS, [1e-7, 1e-7, 1e-7]
 
-    panda = _robot_spec(root, "panda", PANDA_KP, visual=visual)
+    panda = _robot_spec(root, "panda", PANDA_KP, visual=visual, hull_verts=hull_verts)
     hand = panda.body("right_hand")
     obs = cam_mod.observation_camera()
     fovy = float(np.degrees(2 * np.arctan(obs.height / (2 * float(obs.K[1, 1])))))
