@@ -3,7 +3,8 @@
 Synthetic pushes (vtcm_jax.pipelines.synthetic: C = 100 sigma points, 2,048-point clouds, 64 x 64
 images, 50
 steps of 0.1 s) are written as HDF5 logs (vtcm_jax.io.logs, untimed), then re-estimated by
-:func:`vtcm_jax.pipelines.reestimate.reestimate` with the whole batch as one chunk: read and
+:func:`vtcm_jax.pipelines.reestimate.reestimate` with the whole batch as one chunk (or chunks of
+``--chunk``, the next ones read while one runs; the stages are then those of the first): read and
 validate each
 file, one batched EMS fit of the initial clouds (table prior), host-side packing, one jitted,
 vmapped dual filter call (``estimator.estimate_batch``). The first call compiles; the second, on
@@ -84,14 +85,16 @@ def stages(b: Bench, paths, opts, params, repeats):
     with reestimate._Reader(None, 1, len(paths)) as reader:
         loaded = reader.read_here([(str(i), p) for i, p in enumerate(paths)])
     inters = [reestimate._check_log(it, p, lambda msg: None)
-              for (it, _), p in zip(loaded, paths, strict=True)]
+              for (it, _, _, _), p in zip(loaded, paths, strict=True)]
+    base = [obs for _, obs, _, _ in loaded]
     read_s = time.perf_counter() - t0
     t0 = time.perf_counter()  # compiled by the end-to-end calls already (same call)
     pts, mask = pointcloud.pad_clouds([it.cloud for it in inters])
     fits = jax.block_until_ready(shape.fit_superquadrics(pts, mask, table=True))
     fit_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    pri, obs, models, _ = reestimate.build_inputs(inters, fits, reestimate.Prior("flat"))
+    pri, obs, models, _ = reestimate.build_inputs(inters, fits, reestimate.Prior("flat"),
+                                                  base_obs=base)
     jax.block_until_ready((pri, obs, models))
     pack_s = time.perf_counter() - t0
     keys = jax.random.split(jax.random.PRNGKey(0), len(paths))
@@ -123,6 +126,8 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--unique", type=int, default=100, help="distinct interactions written")
     ap.add_argument("--tmp", default=None, help="folder for the logs (default: a temporary one)")
+    ap.add_argument("--chunk", type=int, default=0,
+                    help="logs per chunk (0: each batch as one chunk); stages on the first chunk")
     a = ap.parse_args(argv)
     b = Bench("reestimate")
     params = F.default_params()
@@ -143,8 +148,9 @@ def main(argv=None):
                  write_s=time.perf_counter() - t0,
                  mb_per_file=os.path.getsize(paths[0]) / 1e6)
         for n in sizes:
-            run = lambda n=n: reestimate.reestimate(paths[:n], prior=reestimate.Prior("flat"),
-                                                    chunk=n, params=params, options=opts)
+            c = min(a.chunk, n) if a.chunk > 0 else n
+            run = lambda n=n, c=c: reestimate.reestimate(
+                paths[:n], prior=reestimate.Prior("flat"), chunk=c, params=params, options=opts)
             t0 = time.perf_counter()
             doc = run()  # compiles the fit and the filter for this chunk size
             cold_s = time.perf_counter() - t0
@@ -155,11 +161,12 @@ def main(argv=None):
             est = np.array([doc["results"][f"syn{i:05d}"]["mass_mean"] for i in range(n)])
             gt = np.asarray(truth.mass)[np.arange(n) % len(truth.mass)]
             rel = np.abs(est - gt) / gt
-            row = dict(kind="reestimate", batch=n, steps=a.steps, sigma_points=opts.n_sigma,
-                       first_call_s=cold_s, run_s=warm_s, interactions_per_s=n / warm_s,
-                       **stages(b, paths[:n], opts, params, a.repeats),
+            row = dict(kind="reestimate", batch=n, chunk=c, steps=a.steps,
+                       sigma_points=opts.n_sigma, first_call_s=cold_s, run_s=warm_s,
+                       interactions_per_s=n / warm_s,
+                       **stages(b, paths[:c], opts, params, a.repeats),
                        median_mass_rel_err=float(np.median(rel)))
-            row["filter_interactions_per_s"] = n / row["filter_s"]
+            row["filter_interactions_per_s"] = c / row["filter_s"]
             if ref_step_s is not None:
                 ref_ips = 1 / (ref_step_s * a.steps)
                 row.update(numpy_filter_interactions_per_s=ref_ips,

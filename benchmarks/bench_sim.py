@@ -97,10 +97,22 @@ def main(argv=None):
             chunk = rollout.ray_chunk(camera.observation_camera(), tri)
             img = lambda st, rays, obj, q, cams, chunk=chunk: rollout._observations(
                 group, st, rays, obj, q, cams, chunk=chunk, arm=a.robot)
-            ci, ri = bench.time_jax(img, group.stacked, group.rays, pb.obj, res.qpos[:, 1:],
-                                    cams, repeats=a.repeats)
-            row.update(images_compile_s=ci, images_run_s=ri, frames_per_call=chunk,
-                       pushes_per_s_with_images=B / (r_s + ri))
+            args = (group.stacked, group.rays, pb.obj, res.qpos[:, 1:], cams)
+            # as Bench.time_jax, each part recorded as it ends (kept if a later one times out)
+            t0 = time.perf_counter()
+            compiled = jax.jit(img).lower(*args).compile()
+            ci = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            jax.block_until_ready(compiled(*args))  # warm-up (allocations)
+            row.update(images_compile_s=ci, images_first_run_s=time.perf_counter() - t0,
+                       frames_per_call=chunk)
+            print(f"  images: compile_s={ci:.4g}, first run "
+                  f"{row['images_first_run_s']:.4g} s", flush=True)
+            if os.environ.get("BENCH_AUTOSAVE") == "1":
+                bench.save(quiet=True)
+            ri = bench.time_host(lambda: jax.block_until_ready(compiled(*args)),
+                                 repeats=a.repeats)
+            row.update(images_run_s=ri, pushes_per_s_with_images=B / (r_s + ri))
             print(f"  images: compile_s={ci:.4g}, run_s={ri:.4g}, "
                   f"pushes_per_s_with_images={B / (r_s + ri):.4g}", flush=True)
             if os.environ.get("BENCH_AUTOSAVE") == "1":

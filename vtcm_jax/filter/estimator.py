@@ -23,6 +23,7 @@ import numpy as np
 from vtcm_jax import render as render_model
 from vtcm_jax.dynamics import push as push_model
 from vtcm_jax.dynamics.protocol import AnalyticParams, PushAction, PushState, analytic_step
+from vtcm_jax.errors import InputError
 from vtcm_jax.filter import dual as F
 from vtcm_jax.filter import observation
 from vtcm_jax.geometry.camera import Camera, stack_cameras
@@ -88,26 +89,39 @@ def observations_from_log(it, *, occlusion: bool = True, offline: bool = False) 
 
 
 def observations_from_logs(inters, *, occlusion: bool = True, more_occluded=None,
-                           offline: bool = False) -> F.Observations:
+                           offline: bool = False, base=None) -> F.Observations:
     """:func:`observations_from_log` of logged pushes of one step count and image size, stacked
     on axis 0; the occlusion masks of all of them come from one compiled call.
     ``more_occluded``: per log, ``None`` or further occluded pixels ``[T, H, W]`` (bool), e.g.
-    the robot arm's (:func:`vtcm_jax.sim.robots.arm_masks`), joined to the pad's."""
-    occluded = [None] * len(inters)
+    the robot arm's (:func:`vtcm_jax.sim.robots.arm_masks`), joined to the pad's. ``base``: per
+    log, its unmasked host observations if already made (``make_observations(..., host=True)``
+    with the same tare; the logs' ``images`` are then not read)."""
+    if base is None:
+        base = [F.make_observations(it.images, it.forces, approach=it.approach_forces,
+                                    retreat=it.retreat_forces if offline else None, host=True)
+                for it in inters]
+    obs = F.Observations(*(np.stack(a) for a in zip(*base, strict=True)))
+    B, T = obs.touch_valid.shape
+    occluded = None
     if occlusion:
         f32 = lambda xs: np.asarray(xs, np.float32)
         occluded = np.asarray(_occlusion_masks(
             stack_cameras([it.cameras["observation"] for it in inters]),
             np.stack([f32(it.pusher)[1:] for it in inters]),
             f32([it.pusher_radius for it in inters]), f32([it.finger_length for it in inters])))
-    if more_occluded is not None:
-        occluded = [m if o is None else (o if m is None else o | np.asarray(m, bool))
-                    for o, m in zip(occluded, more_occluded, strict=True)]
-    obs = [F.make_observations(it.images, it.forces, approach=it.approach_forces,
-                               retreat=it.retreat_forces if offline else None, occluded=o,
-                               host=True)
-           for it, o in zip(inters, occluded, strict=True)]
-    return jax.tree.map(lambda *a: np.stack(a), *obs)
+        occluded = occluded.reshape(B, T, -1)
+    if more_occluded is not None and any(m is not None for m in more_occluded):
+        occluded = (np.zeros(obs.vision.shape, bool) if occluded is None else occluded.copy())
+        for b, m in enumerate(more_occluded):
+            if m is not None:
+                m = np.asarray(m, bool)
+                if m.size != T * obs.vision.shape[2]:
+                    raise InputError(f"more_occluded[{b}]: expected {T} frames of "
+                                     f"{obs.vision.shape[2]} pixels, got shape {m.shape}")
+                occluded[b] |= m.reshape(T, -1)
+    if occluded is not None:  # the masked pixels leave the likelihood (per pixel validity)
+        obs = obs._replace(vision_valid=obs.vision_valid[:, :, None] & ~occluded)
+    return obs
 
 
 @compile_cache.jit

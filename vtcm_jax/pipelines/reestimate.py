@@ -200,6 +200,7 @@ def build_inputs(
     seed: int = 0,
     pusher_radius: float | None = None,
     ids: list[str] | None = None,
+    base_obs: list | None = None,
 ):
     """Filter inputs ``(priors, observations, models, betas)`` for logged interactions, batched.
 
@@ -208,6 +209,8 @@ def build_inputs(
     ``pusher_radius``) along the push direction (the front of the finger pad touches the object).
     A cloud larger than ``n_points`` is subsampled with a generator seeded by ``seed`` and the
     log's id (``ids``, default its index), so the choice does not depend on the batch mates.
+    ``base_obs``: per log, its unmasked host observations, offline tare, if already made (the
+    reader's, :func:`_read_checked`; the logs' ``images`` are then not needed).
     """
     ids = [str(i) for i in range(len(inters))] if ids is None else ids
     betas = np.asarray(fits.beta)
@@ -223,16 +226,26 @@ def build_inputs(
     arm = [robots.arm_masks(it.robot_joints[1:], it.cameras["observation"].to_camera())
            if np.asarray(it.robot_joints).size else None for it in inters]
     # re-estimation comes after the push: the offset is interpolated between both windows
-    obss = F.observations_from_logs(inters, more_occluded=arm, offline=True)
+    obss = F.observations_from_logs(inters, more_occluded=arm, offline=True, base=base_obs)
     priors = F.make_priors(pose0, mean, var)
     return jax.tree.map(jnp.asarray, priors), jax.tree.map(jnp.asarray, obss), models, betas
 
 
+def _check_cloud(cloud, path: str) -> list[str]:
+    """Schema checks of a log's cloud (InputError naming the file and the field) and its
+    non-fatal warnings."""
+    name = f"{path}: /initial_views/cloud"
+    validate_cloud(cloud, name=name)
+    msg = unit_warning(cloud, name=name)
+    return [msg] if msg else []
+
+
 def _check_log(it, path: str, warn: Callable[[str], None], key=None):
-    """Check one read log for re-estimation; InputError names the file and the field. A
-    realistic log's cloud is replaced by the segmentation of its raw views (``key``: the
-    segmentation's PRNG key, default ``PRNGKey(0)``), a robot log's after its self-filter
-    (:func:`vtcm_jax.sim.robots.realistic_cloud`)."""
+    """The checks of a read log (:func:`_read_checked`) that need this process: the robot
+    models of a robot log, and a realistic log's cloud, replaced by the segmentation of its
+    raw views (``key``: the segmentation's PRNG key, default ``PRNGKey(0)``), a robot log's
+    after its self-filter (:func:`vtcm_jax.sim.robots.realistic_cloud`), then checked.
+    InputError names the file and the field."""
     robot = np.asarray(it.robot_joints).size > 0
     if robot:
         try:
@@ -248,15 +261,8 @@ def _check_log(it, path: str, warn: Callable[[str], None], key=None):
         else:
             cloud = object_cloud(cams, it.view_depth, key, n_points=CLOUD_POINTS)
         it = it._replace(cloud=cloud)
-    name = f"{path}: /initial_views/cloud"
-    validate_cloud(it.cloud, name=name)
-    msg = unit_warning(it.cloud, name=name)
-    if msg:
-        warn(msg)
-    try:
-        F.observations_from_log(it, occlusion=False)  # checks only: the masks cannot fail
-    except InputError as e:
-        raise InputError(f"{path}: {e}") from None
+        for msg in _check_cloud(it.cloud, path):
+            warn(msg)
     return it
 
 
@@ -327,28 +333,32 @@ def reestimate(
     chunks = [todo[c0 : c0 + chunk] for c0 in range(0, len(todo), chunk)]
     with _Reader(read_workers, len(chunks), len(todo)) as reader, \
             ThreadPoolExecutor(1) as writer:
-        pending = [reader.submit(c) for c in chunks[1:2]]  # the next chunk reads meanwhile
+        # the next chunks read meanwhile (two ahead, so the readers never wait for this one)
+        pending = [reader.submit(c) for c in chunks[1:1 + _AHEAD]]
         loaded = reader.read_here(chunks[0]) if chunks else []
         written = None
         for i in range(len(chunks)):
             if i > 0:
                 loaded = pending.pop(0).result()
-                pending += [reader.submit(c) for c in chunks[i + 1 : i + 2]]
+                pending += [reader.submit(c) for c in chunks[i + _AHEAD : i + _AHEAD + 1]]
             batch = []
-            for (rid, p), (it, err) in zip(chunks[i], loaded, strict=True):
+            for (rid, p), (it, obs, notes, err) in zip(chunks[i], loaded, strict=True):
                 doc["errors"].pop(rid, None)  # retried now
                 try:
                     if err is not None:
                         raise InputError(err)
+                    for msg in notes:
+                        warn(msg)
                     # the segmentation's key (a device call: only for the logs that need it)
                     k_seg = (jax.random.fold_in(log_key(seed, rid), 1)
                              if it.perception == "realistic" else None)
-                    batch.append((rid, p, _check_log(it, p, warn, k_seg)))
+                    batch.append((rid, p, _check_log(it, p, warn, k_seg), obs))
                 except InputError as e:
                     fail(rid, p, str(e))
             groups: dict = {}
             for b in batch:  # same step count and image size share one program
-                groups.setdefault((b[2].images.shape, b[2].forces.shape), []).append(b)
+                cam = b[2].cameras["observation"]
+                groups.setdefault((b[3].vision.shape, cam.height, cam.width), []).append(b)
             for group in groups.values():
                 _run_group(group, prior, params, options, chunk, seed, doc, fail, warn,
                            whole=len(chunks) > 1)
@@ -365,13 +375,24 @@ def reestimate(
 
 
 def _read_checked(path: str):
-    """One log read and checked against the schema (in a reader process or here):
-    ``(interaction or None, error message or None)``; segmentation and the cloud checks follow
-    in this process (:func:`_check_log`)."""
+    """One log read and checked (in a reader process or here, NumPy only): ``(interaction
+    without its images, its unmasked host observations with the offline tare, warnings, None)``,
+    or ``(None, None, [], error message)``. The observations are what the filter reads of the
+    images, so the images are not sent twice; the checks that need this process follow in
+    :func:`_check_log`."""
     try:
-        return read_interaction(path), None
+        it = read_interaction(path)
+        try:
+            obs = F.make_observations(it.images, it.forces, approach=it.approach_forces,
+                                      retreat=it.retreat_forces, host=True)
+        except InputError as e:
+            raise InputError(f"{path}: {e}") from None
+        if it.perception == "realistic":  # segmented and checked in this process
+            return it._replace(images=None), obs, [], None
+        # only a realistic log's raw views are needed beyond this point
+        return it._replace(images=None, view_depth=None), obs, _check_cloud(it.cloud, path), None
     except InputError as e:
-        return None, str(e)
+        return None, None, [], str(e)
 
 
 def _exit_with_parent(parent: int, period: float = 0.5) -> None:
@@ -390,20 +411,23 @@ def _exit_with_parent(parent: int, period: float = 0.5) -> None:
 
 
 _POOLS: dict[int, ProcessPoolExecutor] = {}  # reader pools by size (shut down at exit)
+_AHEAD = 2  # chunks read ahead of the one being estimated
+_MANY = 128  # logs worth reader processes: more take longer to read here than workers to start
 
 
 class _Reader:
     """Reads the logs of a chunk, ahead of the filter, in worker processes (h5py holds one
-    global lock, so threads would not read in parallel). The first chunk is read in this process
-    while the workers start, unless it is the only chunk and a large one; a small batch reads
-    everything here. ``workers``: None = one per CPU (at most 16), 0 = no worker processes."""
+    global lock, so threads would not read in parallel). A small first chunk is read in this
+    process while the workers start, unless they are running already (a pool kept from an
+    earlier call); a small batch reads everything here. ``workers``: None = one per CPU (at
+    most 16), 0 = no worker processes."""
 
     def __init__(self, workers: int | None, n_chunks: int, n_logs: int):
         if workers is None:
-            workers = min(os.cpu_count() or 1, 16) if (n_chunks > 1 or n_logs >= 128) else 0
+            workers = min(os.cpu_count() or 1, 16) if (n_chunks > 1 or n_logs >= _MANY) else 0
         self.workers = workers
         self.pool = None
-        self.single = n_chunks == 1
+        self.warm = workers in _POOLS and not getattr(_POOLS[workers], "_broken", False)
 
     def __enter__(self):
         return self
@@ -440,7 +464,9 @@ class _Reader:
         return _Gather(self._pool().map(_read_checked, paths, chunksize=size))
 
     def read_here(self, items, local: bool = False):
-        if self.workers and self.single and not local:  # one large chunk: read it in parallel
+        """The chunk's ``_read_checked`` results, now: by the workers if they are running or
+        the chunk is large, else in this process."""
+        if self.workers and not local and (self.warm or len(items) >= _MANY):
             return self.submit(items).result()
         return [_read_checked(p) for _, p in items]
 
@@ -483,12 +509,13 @@ def _run_group(items, prior, params, options, chunk, seed, doc, fail, warn, whol
     work per group); otherwise only the group's real clouds are fitted."""
     n = len(items)
     pad = [items[0]] * (chunk - n if whole else 0)
-    inters = [it for _, _, it in items + pad]
-    ids = [rid for rid, _, _ in items + pad]
+    inters = [it for _, _, it, _ in items + pad]
+    ids = [rid for rid, _, _, _ in items + pad]
     pts, mask = pad_clouds([it.cloud for it in inters])
     # the schema puts the table at z = 0 and every logged object rests on it
     fits = fit_superquadrics(pts, mask, table=True)
-    pri, obs, models, betas = build_inputs(inters, fits, prior, seed=seed, ids=ids)
+    pri, obs, models, betas = build_inputs(inters, fits, prior, seed=seed, ids=ids,
+                                           base_obs=[o for _, _, _, o in items + pad])
     keys = log_keys(seed, ids)
     batched = (pad_leading(pri, chunk), pad_leading(obs, chunk), pad_leading(models, chunk),
                pad_leading(keys, chunk))
@@ -502,7 +529,7 @@ def _run_group(items, prior, params, options, chunk, seed, doc, fail, warn, whol
     res = jax.tree.map(np.asarray, res)
     means = res.means[:n, :, 3]
     var = res.covs[:n, :, 3, 3]
-    for i, (rid, p, it) in enumerate(items):
+    for i, (rid, p, it, _) in enumerate(items):
         health = _health(res, i)
         if not (np.all(np.isfinite(means[i])) and np.all(np.isfinite(var[i]))):
             fail(rid, p, f"{p}: the filter diverged (non-finite belief; {health['nonfinite']} "
