@@ -110,7 +110,7 @@ def main(argv=None):
                   f"{row['images_first_run_s']:.4g} s", flush=True)
             if os.environ.get("BENCH_AUTOSAVE") == "1":
                 bench.save(quiet=True)
-            ri = bench.time_host(lambda: jax.block_until_ready(compiled(*args)),
+            ri = bench.time_host(lambda c=compiled, x=args: jax.block_until_ready(c(*x)),
                                  repeats=a.repeats)
             row.update(images_run_s=ri, pushes_per_s_with_images=B / (r_s + ri))
             print(f"  images: compile_s={ci:.4g}, run_s={ri:.4g}, "

@@ -50,11 +50,11 @@ def main(argv=None):
         r = robots.push(rs, p.pose0, p.contact, p.direction)
         q = r.qpos[1::5]
 
-        def cast(hull):
+        def cast(hull, spec=spec, q=q, cam=r.camera, shape=rs.shape_geom):
             m = robots.scene_spec(spec, hull_verts=hull).compile()
             d = mujoco.MjData(m)
-            arm, _ = rollout.ray_hits(m, d, q, r.camera, robots.ROBOT_ONLY)
-            obj = rollout.ray_depth(m, d, rs.shape_geom, q, r.camera, robots.ARM_RAY_GROUPS)
+            arm, _ = rollout.ray_hits(m, d, q, cam, robots.ROBOT_ONLY)
+            obj = rollout.ray_depth(m, d, shape, q, cam, robots.ARM_RAY_GROUPS)
             return arm >= 0, obj > 0
 
         arm0, obj0 = cast(None)

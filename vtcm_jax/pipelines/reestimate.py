@@ -31,6 +31,7 @@ import json
 import os
 from collections.abc import Callable, Iterable
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -46,7 +47,7 @@ from vtcm_jax.io.priors import Prior
 from vtcm_jax.shape import fit_superquadrics
 from vtcm_jax.shape.segmentation import object_cloud
 from vtcm_jax.sim import robots
-from vtcm_jax.util import sharding
+from vtcm_jax.util import ahead, sharding
 from vtcm_jax.util.padding import fixed_size_cloud, pad_leading
 from vtcm_jax.version import __version__
 
@@ -213,6 +214,14 @@ def build_inputs(
     reader's, :func:`_read_checked`; the logs' ``images`` are then not needed).
     """
     ids = [str(i) for i in range(len(inters))] if ids is None else ids
+    priors, models, betas = _log_models(inters, fits, prior, n_points=n_points, seed=seed,
+                                        pusher_radius=pusher_radius, ids=ids)
+    obss = _log_observations(inters, base_obs)
+    return jax.tree.map(jnp.asarray, priors), jax.tree.map(jnp.asarray, obss), models, betas
+
+
+def _log_models(inters, fits, prior, *, n_points, seed, pusher_radius, ids):
+    """:func:`build_inputs`' ``(priors (host), models, betas)``: what depends on the fits."""
     betas = np.asarray(fits.beta)
     pose0 = np.stack([np.asarray(fits.translation)[:, 0], np.asarray(fits.translation)[:, 1],
                       np.asarray(fits.yaw)], 1).astype(np.float32)
@@ -222,13 +231,29 @@ def build_inputs(
                            for it, rid in zip(inters, ids, strict=True)), strict=True)
     models = models_from_logs(inters, betas, pose0, np.stack(clouds), np.stack(cmasks),
                               pusher_radius=pusher_radius)
+    return F.make_priors(pose0, mean, var), models, betas
+
+
+def _log_observations(inters, base_obs=None):
+    """:func:`build_inputs`' observations (host): what does not depend on the fits."""
     # a robot log's arm hides part of the object: its pixels, from the joint path, are masked
     arm = [robots.arm_masks(it.robot_joints[1:], it.cameras["observation"].to_camera())
            if np.asarray(it.robot_joints).size else None for it in inters]
     # re-estimation comes after the push: the offset is interpolated between both windows
-    obss = F.observations_from_logs(inters, more_occluded=arm, offline=True, base=base_obs)
-    priors = F.make_priors(pose0, mean, var)
-    return jax.tree.map(jnp.asarray, priors), jax.tree.map(jnp.asarray, obss), models, betas
+    return F.observations_from_logs(inters, more_occluded=arm, offline=True, base=base_obs)
+
+
+class _PlaceholderFits(NamedTuple):
+    """What :func:`_log_models` reads of a fit, for compiling the filter before the fit ends."""
+    beta: np.ndarray  # [B, 5]
+    translation: np.ndarray  # [B, 3]
+    yaw: np.ndarray  # [B]
+
+
+def _placeholder_fits(n: int) -> _PlaceholderFits:
+    box = np.array([0.05, 0.05, 0.05, 1.0, 1.0], np.float32)  # a 10 cm cube at the origin
+    return _PlaceholderFits(np.tile(box, (n, 1)), np.zeros((n, 3), np.float32),
+                            np.zeros(n, np.float32))
 
 
 def _check_cloud(cloud, path: str) -> list[str]:
@@ -512,20 +537,30 @@ def _run_group(items, prior, params, options, chunk, seed, doc, fail, warn, whol
     inters = [it for _, _, it, _ in items + pad]
     ids = [rid for rid, _, _, _ in items + pad]
     pts, mask = pad_clouds([it.cloud for it in inters])
-    # the schema puts the table at z = 0 and every logged object rests on it
-    fits = fit_superquadrics(pts, mask, table=True)
-    pri, obs, models, betas = build_inputs(inters, fits, prior, seed=seed, ids=ids,
-                                           base_obs=[o for _, _, _, o in items + pad])
-    keys = log_keys(seed, ids)
-    batched = (pad_leading(pri, chunk), pad_leading(obs, chunk), pad_leading(models, chunk),
-               pad_leading(keys, chunk))
+    obs = jax.tree.map(jnp.asarray, _log_observations(inters, [o for *_, o in items + pad]))
+    keys = pad_leading(log_keys(seed, ids), chunk)
+    settings = dict(n_points=CLOUD_POINTS, seed=seed, pusher_radius=None, ids=ids)
+
     def fn(pri, obs, models, keys, params):  # the compiled entry point, options fixed
         return estimate_batch(pri, obs, models, params, keys=keys, options=options)
 
-    if jax.device_count() > 1:  # split the chunk over every device (and host)
-        res = sharding.map_sharded(fn, batched, (params,))
-    else:
-        res = fn(*batched, params)
+    def run(pri, models):
+        args = (pad_leading(jax.tree.map(jnp.asarray, pri), chunk), pad_leading(obs, chunk),
+                pad_leading(models, chunk), keys)
+        if jax.device_count() > 1:  # split the chunk over every device (and host)
+            return sharding.map_sharded(fn, args, (params,))
+        return fn(*args, params)
+
+    # the filter compiles while the shapes are fitted (util.ahead), on placeholder shapes
+    key = ("estimate_batch", chunk, jax.tree.map(np.shape, obs), options)
+    placeholder = lambda: run(*_log_models(inters, _placeholder_fits(len(inters)), prior,
+                                           **settings)[:2])
+    warm = ahead.compile_ahead(key, placeholder) if jax.device_count() == 1 else None
+    # the schema puts the table at z = 0 and every logged object rests on it
+    fits = fit_superquadrics(pts, mask, table=True)
+    pri, models, betas = _log_models(inters, fits, prior, **settings)
+    ahead.wait_ahead(warm)
+    res = run(pri, models)
     res = jax.tree.map(np.asarray, res)
     means = res.means[:n, :, 3]
     var = res.covs[:n, :, 3, 3]

@@ -21,6 +21,8 @@ slowest), for use inside other jitted code.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -43,7 +45,7 @@ from vtcm_jax.shape.ems import (
     prepare,
     start_carry,
 )
-from vtcm_jax.util import compile_cache
+from vtcm_jax.util import ahead, compile_cache
 from vtcm_jax.util.padding import capacity, next_pow2
 
 # the compiled programs of the host-driven fit (stored for later CLI processes: util.compile_cache)
@@ -71,15 +73,33 @@ def _round_bucket(n: int, top: int) -> int:
     return max(s, n)
 
 
-def _run_round(data, state, active, n_iters, w0, tol, opts, top):
+def _run_round(data, state, active, n_iters, w0, tol, opts, top, warm=None):
     """One round of the ``active`` jobs (packed into the smallest round bucket, the padding lanes
-    done); returns (their new states, log-likelihoods, statistics), unpadded, on the host."""
+    done); returns (their new states, log-likelihoods, statistics), unpadded, on the host.
+    ``warm``: bucket -> the :func:`_warm_rounds` run of its program, waited for here."""
     n = active.size
-    lanes = np.concatenate([active, np.full(_round_bucket(n, top) - n, active[0])])
+    size = _round_bucket(n, top)
+    ahead.wait_ahead((warm or {}).pop(size, None))
+    lanes = np.concatenate([active, np.full(size - n, active[0])])
     c = _take(state, lanes)
     c = c._replace(done=np.where(np.arange(lanes.size) < n, c.done, True))
     out = _round(_take(data, lanes // len(opts.starts)), c, n_iters, w0, tol, opts=opts)
     return jax.tree.map(lambda a: np.asarray(a)[:n], out)
+
+
+def _warm_rounds(data, state, n_iters, w0, tol, opts, top) -> dict:
+    """The round programs of the buckets below ``top`` (those a fit reaches as its clouds
+    finish), compiled ahead (:mod:`vtcm_jax.util.ahead`) on lanes that are all done."""
+    warm, s = {}, top // 4
+    while s >= 1:
+        key = ("em_round", s, data.xs.shape[1:], opts, n_iters)
+        if ahead.ahead_wanted(key):  # copies: the caller's arrays change as the rounds run
+            lanes = np.zeros(s, np.int64)
+            c = _take(state, lanes)._replace(done=np.ones(s, bool))
+            warm[s] = ahead.compile_ahead(key, functools.partial(
+                _round, _take(data, lanes), c, n_iters, w0, tol, opts=opts))
+        s //= 4
+    return warm
 
 
 def _fit_rounds(points, mask, w0, table_z, tol, opts: Options, *, round_iters: int,
@@ -112,10 +132,19 @@ def _fit_rounds(points, mask, w0, table_z, tol, opts: Options, *, round_iters: i
     ll = np.full(Bb * nS, -np.inf, np.float32)
     stats = np.zeros((Bb * nS, N_STATS), np.float32)
     ran = np.zeros(Bb * nS, bool)
+    shape2 = lambda a: a.reshape((Bb, nS) + a.shape[1:])
+    warm = _warm_rounds(coarse, jobs, round_iters, w0, tol, opts, Bb)
+    p_iters = polish_iters if polish.any() else 0
+    key, warm_polish = ("polish_finish", Bb, full.xs.shape[1:], opts, p_iters), None
+    if ahead.ahead_wanted(key):  # the finish too, on the starts as they are now
+        best = pick_best(shape2(ll), jax.tree.map(shape2, jobs), shape2(ran))
+        warm_polish = ahead.compile_ahead(key, functools.partial(
+            _polish_finish, cl, best, jnp.asarray(polish), w0, tol, opts=opts,
+            polish_iters=p_iters))
     active = np.arange(B) * nS
     ran[active] = True
     while active.size:  # rounds (a handful), not clouds
-        c, ll_r, st_r = _run_round(coarse, jobs, active, round_iters, w0, tol, opts, Bb)
+        c, ll_r, st_r = _run_round(coarse, jobs, active, round_iters, w0, tol, opts, Bb, warm)
         _put(jobs, active, c)
         ll[active], stats[active] = ll_r, st_r
         fin = active[c.done]
@@ -124,10 +153,11 @@ def _fit_rounds(points, mask, w0, table_z, tol, opts: Options, *, round_iters: i
             nxt = nxt[np.asarray(is_poor(stats[nxt], opts))]
         ran[nxt + 1] = True
         active = np.concatenate([active[~c.done], nxt + 1])
-    shape2 = lambda a: a.reshape((Bb, nS) + a.shape[1:])
+    ahead.drop_ahead(warm.values())  # buckets this fit did not reach
     best = pick_best(shape2(ll), jax.tree.map(shape2, jobs), shape2(ran))
+    ahead.wait_ahead(warm_polish)
     fit = _polish_finish(cl, best, jnp.asarray(polish), w0, tol, opts=opts,
-                         polish_iters=polish_iters if polish.any() else 0)
+                         polish_iters=p_iters)
     return (jax.tree.map(lambda a: a[:B], fit), shape2(ll)[:B], shape2(stats)[:B],
             shape2(ran)[:B])
 

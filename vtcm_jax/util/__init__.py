@@ -5,13 +5,22 @@ compiled programs' caches.
 * :mod:`~vtcm_jax.util.sharding`: a batch axis split over devices and hosts;
 * :mod:`~vtcm_jax.util.cpu_flags`: the XLA flag that keeps the CPU runtime from wedging;
 * :mod:`~vtcm_jax.util.compile_cache`: JAX's persistent compilation cache and ``jit``, whose
-  programs a later ``vtcm`` process loads without tracing them.
+  programs a later ``vtcm`` process loads without tracing them;
+* :mod:`~vtcm_jax.util.ahead`: programs compiled in background threads ahead of their first call.
 """
 
+from vtcm_jax.util import ahead as ahead
 from vtcm_jax.util import compile_cache as compile_cache
 from vtcm_jax.util import cpu_flags as cpu_flags
 from vtcm_jax.util import padding as padding
 from vtcm_jax.util import sharding as sharding
+from vtcm_jax.util.ahead import ENV_AHEAD as ENV_AHEAD
+from vtcm_jax.util.ahead import MIN_CPUS_AHEAD as MIN_CPUS_AHEAD
+from vtcm_jax.util.ahead import ahead_enabled as ahead_enabled
+from vtcm_jax.util.ahead import ahead_wanted as ahead_wanted
+from vtcm_jax.util.ahead import compile_ahead as compile_ahead
+from vtcm_jax.util.ahead import drop_ahead as drop_ahead
+from vtcm_jax.util.ahead import wait_ahead as wait_ahead
 from vtcm_jax.util.compile_cache import ENV_DIR as ENV_DIR
 from vtcm_jax.util.compile_cache import ENV_OFF as ENV_OFF
 from vtcm_jax.util.compile_cache import cache_dir as cache_dir
