@@ -26,9 +26,9 @@ def test_switch(monkeypatch):
     monkeypatch.setenv(ahead.ENV_AHEAD, "1")
     assert ahead.ahead_enabled()
     monkeypatch.delenv(ahead.ENV_AHEAD)
-    monkeypatch.setattr(ahead.os, "cpu_count", lambda: ahead.MIN_CPUS_AHEAD - 1)
+    monkeypatch.setattr(ahead, "_cpus", lambda: ahead.MIN_CPUS_AHEAD - 1)
     assert not ahead.ahead_enabled()
-    monkeypatch.setattr(ahead.os, "cpu_count", lambda: ahead.MIN_CPUS_AHEAD)
+    monkeypatch.setattr(ahead, "_cpus", lambda: ahead.MIN_CPUS_AHEAD)
     assert ahead.ahead_enabled()
 
 

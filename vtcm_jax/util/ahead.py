@@ -34,14 +34,22 @@ def ahead_enabled() -> bool:
     v = os.environ.get(ENV_AHEAD, "").strip()
     if v in ("0", "1"):
         return v == "1"
-    return (os.cpu_count() or 1) >= MIN_CPUS_AHEAD
+    return _cpus() >= MIN_CPUS_AHEAD
+
+
+def _cpus() -> int:
+    """CPUs this process may run on (its affinity, where the OS tells it)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
 
 
 def _pool() -> ThreadPoolExecutor:
     global _POOL
     with _LOCK:
         if _POOL is None:
-            n = max(1, min(8, (os.cpu_count() or 2) - 1))
+            n = max(1, min(8, _cpus() - 1))
             _POOL = ThreadPoolExecutor(n, thread_name_prefix="vtcm-ahead")
         return _POOL
 
