@@ -45,6 +45,7 @@ from vtcm_jax.filter.estimator import observations_from_logs as observations_fro
 from vtcm_jax.filter.estimator import observe as observe
 from vtcm_jax.filter.estimator import observe_soft as observe_soft
 from vtcm_jax.filter.estimator import process as process
+from vtcm_jax.filter.estimator import unmasked_observations as unmasked_observations
 from vtcm_jax.filter.learn import Tunables as Tunables
 from vtcm_jax.filter.learn import final_errors as final_errors
 from vtcm_jax.filter.learn import fit as fit

@@ -97,9 +97,7 @@ def observations_from_logs(inters, *, occlusion: bool = True, more_occluded=None
     log, its unmasked host observations if already made (``make_observations(..., host=True)``
     with the same tare; the logs' ``images`` are then not read)."""
     if base is None:
-        base = [F.make_observations(it.images, it.forces, approach=it.approach_forces,
-                                    retreat=it.retreat_forces if offline else None, host=True)
-                for it in inters]
+        base = [unmasked_observations(it, offline=offline) for it in inters]
     obs = F.Observations(*(np.stack(a) for a in zip(*base, strict=True)))
     B, T = obs.touch_valid.shape
     occluded = None
@@ -122,6 +120,13 @@ def observations_from_logs(inters, *, occlusion: bool = True, more_occluded=None
     if occluded is not None:  # the masked pixels leave the likelihood (per pixel validity)
         obs = obs._replace(vision_valid=obs.vision_valid[:, :, None] & ~occluded)
     return obs
+
+
+def unmasked_observations(it, *, offline: bool = False) -> F.Observations:
+    """A log's observations as host arrays, tared (``offline``: by both zero-load windows),
+    without occlusion masks: what :func:`observations_from_logs` masks and stacks."""
+    return F.make_observations(it.images, it.forces, approach=it.approach_forces,
+                               retreat=it.retreat_forces if offline else None, host=True)
 
 
 @compile_cache.jit

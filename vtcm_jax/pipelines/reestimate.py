@@ -408,8 +408,7 @@ def _read_checked(path: str):
     try:
         it = read_interaction(path)
         try:
-            obs = F.make_observations(it.images, it.forces, approach=it.approach_forces,
-                                      retreat=it.retreat_forces, host=True)
+            obs = F.unmasked_observations(it, offline=True)
         except InputError as e:
             raise InputError(f"{path}: {e}") from None
         if it.perception == "realistic":  # segmented and checked in this process

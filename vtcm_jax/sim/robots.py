@@ -85,6 +85,7 @@ fraction of a second with nothing to compile.
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import os
 from typing import NamedTuple
@@ -213,20 +214,26 @@ def _hull_mesh(mesh, k: int) -> None:
     far, so the result lies inside the link's hull. The links are convex or nearly so; mjx.ray
     tests every triangle of every mesh for every pixel, and this cuts the 6,074 triangles of
     the links near the camera to 1,012 (48 vertices)."""
-    import trimesh
-    from scipy.spatial import ConvexHull
-
-    v = np.asarray(trimesh.load(mesh.file, force="mesh").vertices, np.float64)
-    v = v * np.asarray(mesh.scale, np.float64)
-    if len(v) > k:
-        v = v[ConvexHull(v, qhull_options=f"Qt TA{k - 4}").vertices]
-    h = trimesh.convex.convex_hull(v)  # outward-oriented faces
+    verts, faces = _hull(mesh.file, tuple(float(x) for x in mesh.scale), k)
     mesh.file = ""
     mesh.scale = [1.0, 1.0, 1.0]
     mesh.usernormal, mesh.userfacenormal = [], []
     mesh.usertexcoord, mesh.userfacetexcoord = [], []
-    mesh.uservert = np.asarray(h.vertices, np.float64).ravel()
-    mesh.userface = np.asarray(h.faces, np.int32).ravel()
+    mesh.uservert, mesh.userface = verts, faces
+
+
+@functools.cache
+def _hull(file: str, scale: tuple, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(vertices [3 NV] float64, faces [3 NF] int32)``, flat, of :func:`_hull_mesh`: every
+    object's scene has the same robots, so each link's file is read and hulled once."""
+    import trimesh
+    from scipy.spatial import ConvexHull
+
+    v = np.asarray(trimesh.load(file, force="mesh").vertices, np.float64) * np.asarray(scale)
+    if len(v) > k:
+        v = v[ConvexHull(v, qhull_options=f"Qt TA{k - 4}").vertices]
+    h = trimesh.convex.convex_hull(v)  # outward-oriented faces
+    return np.asarray(h.vertices, np.float64).ravel(), np.asarray(h.faces, np.int32).ravel()
 
 
 def _gripper_spec(root: str, *, visual: bool, hull_verts: int | None):
