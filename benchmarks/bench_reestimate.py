@@ -1,19 +1,20 @@
 """Whole batch re-estimation (``vtcm estimate``): interactions per second from logs to masses.
 
 Synthetic pushes (vtcm_jax.pipelines.synthetic: C = 100 sigma points, 2,048-point clouds, 64 x 64
-images, 50
-steps of 0.1 s) are written as HDF5 logs (vtcm_jax.io.logs, untimed), then re-estimated by
-:func:`vtcm_jax.pipelines.reestimate.reestimate` with the whole batch as one chunk (or chunks of
-``--chunk``, the next ones read while one runs; the stages are then those of the first): read and
-validate each
-file, one batched EMS fit of the initial clouds (table prior), host-side packing, one jitted,
-vmapped dual filter call (``estimator.estimate_batch``). The first call compiles; the second, on
-the same files, is the throughput figure (``interactions_per_s``). Stages are timed apart with the
-same functions: ``read_s`` (read_interaction, in reader processes for 128+ logs, and the
-checks), ``fit_s`` (pad_clouds +
-fit_superquadrics), ``pack_s`` (build_inputs), ``filter_s`` (the compiled ``estimate_batch``) and
-``write_s`` (the chunk's results as JSON, write_json_atomic). Logs beyond ``--unique`` are file
-copies of the first ones (writing is slow and not what is measured).
+images, 50 steps of 0.1 s) are written as HDF5 logs (vtcm_jax.io.logs, untimed), then
+re-estimated by :func:`vtcm_jax.pipelines.reestimate.reestimate` with the whole batch as one
+chunk (or chunks of ``--chunk``, the next ones read while one runs), each run writing a fresh
+results file (``--out``): read and validate each file, one batched EMS fit of the initial clouds
+(table prior), host-side packing, one jitted, vmapped dual filter call
+(``estimator.estimate_batch``), the results JSON. The first call compiles; the second, on the
+same files, is the throughput figure (``interactions_per_s``), and ``main_<stage>_s`` are the
+seconds its main thread spent in each stage (``reestimate(timings=...)``; reading ahead and
+writing run beside it, so only their waits count). The stages of one chunk are also timed apart
+with the same functions: ``read_s`` (read_interaction, in reader processes for 128+ logs, and
+the checks), ``fit_s`` (pad_clouds + fit_superquadrics), ``pack_s`` (build_inputs), ``filter_s``
+(the compiled ``estimate_batch``) and ``write_s`` (the chunk's results as JSON,
+write_json_atomic). Logs beyond ``--unique`` are file copies of the first ones (writing is slow
+and not what is measured).
 
 Reference in the same run, on the same machine's CPU: the NumPy loop filter
 (benchmarks/ref_filter_numpy.py, Python loops over sigma points) on ``--ref-interactions``
@@ -149,13 +150,18 @@ def main(argv=None):
                  mb_per_file=os.path.getsize(paths[0]) / 1e6)
         for n in sizes:
             c = min(a.chunk, n) if a.chunk > 0 else n
-            run = lambda n=n, c=c: reestimate.reestimate(
-                paths[:n], prior=reestimate.Prior("flat"), chunk=c, params=params, options=opts)
+            def run(tag, timings=None, n=n, c=c):  # each run writes a fresh results file
+                return reestimate.reestimate(
+                    paths[:n], prior=reestimate.Prior("flat"), chunk=c, params=params,
+                    options=opts, out=os.path.join(tmp, f"results-{n}-{tag}.json"),
+                    timings=timings)
+
             t0 = time.perf_counter()
-            doc = run()  # compiles the fit and the filter for this chunk size
+            doc = run("cold")  # compiles the fit and the filter for this chunk size
             cold_s = time.perf_counter() - t0
+            main_s: dict = {}
             t0 = time.perf_counter()
-            doc = run()
+            doc = run("warm", main_s)
             warm_s = time.perf_counter() - t0
             assert len(doc["results"]) == n, doc["errors"]
             est = np.array([doc["results"][f"syn{i:05d}"]["mass_mean"] for i in range(n)])
@@ -165,6 +171,7 @@ def main(argv=None):
                        sigma_points=opts.n_sigma, first_call_s=cold_s, run_s=warm_s,
                        interactions_per_s=n / warm_s,
                        **stages(b, paths[:c], opts, params, a.repeats),
+                       **{f"main_{k}_s": v for k, v in main_s.items()},
                        median_mass_rel_err=float(np.median(rel)))
             row["filter_interactions_per_s"] = c / row["filter_s"]
             if ref_step_s is not None:

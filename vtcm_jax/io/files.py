@@ -52,12 +52,25 @@ def atomic_write(path: str, write: Callable[[str], None], *, suffix: str = "") -
     return path
 
 
+def json_lines(doc, depth: int = 2, indent: str = "") -> str:
+    """``doc`` as JSON with the dicts of its first ``depth`` levels one entry per line and
+    everything deeper on one line each (a results file: one record per line). Deeper values go
+    through the json module's C encoder, which ``indent`` would turn off (3x slower)."""
+    if depth <= 0 or not isinstance(doc, dict) or not doc:
+        return json.dumps(doc)
+    inner = indent + " "
+    items = ",\n".join(f"{inner}{json.dumps(str(k))}: {json_lines(v, depth - 1, inner)}"
+                        for k, v in doc.items())
+    return "{\n" + items + "\n" + indent + "}"
+
+
 def write_json_atomic(path: str, doc) -> str:
-    """Write ``doc`` as JSON (indent 1) to ``path`` with :func:`atomic_write`."""
+    """Write ``doc`` as JSON (:func:`json_lines`) to ``path`` with :func:`atomic_write`."""
 
     def write(tmp):
         with open(tmp, "w") as f:
-            json.dump(doc, f, indent=1)
+            f.write(json_lines(doc))
+            f.write("\n")
 
     return atomic_write(path, write, suffix=".json")
 

@@ -26,9 +26,11 @@ log is reported by name, recorded under ``errors``, and the batch goes on.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
+import time
 from collections.abc import Callable, Iterable
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from typing import NamedTuple
@@ -306,6 +308,7 @@ def reestimate(
     on_error: Callable[[str, str], None] | None = None,
     on_warning: Callable[[str], None] | None = None,
     read_workers: int | None = None,
+    timings: dict | None = None,
 ) -> dict:
     """Re-estimate every log in ``paths``; results keyed by stable id (:func:`stable_ids`).
 
@@ -327,6 +330,10 @@ def reestimate(
     The next chunk's logs are read in ``read_workers`` processes (None: one per CPU, up to 16,
     when there is more than one chunk or 128+ logs; 0: all in this process) while this chunk
     runs, and each chunk's results are written while the next one runs.
+
+    ``timings``: if given, a dict into which the seconds this process spends on each stage are
+    summed (``wait_read``, ``check``, ``fit``, ``pack``, ``filter``, ``record``, ``wait_write``;
+    a stage's time elsewhere, such as reading ahead, is not in it).
     """
     params = F.default_params() if params is None else params
     warn = on_warning or (lambda msg: None)
@@ -356,16 +363,20 @@ def reestimate(
     if on_start:
         on_start(len(items), len(items) - len(todo))
     chunks = [todo[c0 : c0 + chunk] for c0 in range(0, len(todo), chunk)]
+    clock = _Clock(timings)
     with _Reader(read_workers, len(chunks), len(todo)) as reader, \
             ThreadPoolExecutor(1) as writer:
         # the next chunks read meanwhile (two ahead, so the readers never wait for this one)
         pending = [reader.submit(c) for c in chunks[1:1 + _AHEAD]]
-        loaded = reader.read_here(chunks[0]) if chunks else []
+        with clock("wait_read"):
+            loaded = reader.read_here(chunks[0]) if chunks else []
         written = None
         for i in range(len(chunks)):
             if i > 0:
-                loaded = pending.pop(0).result()
+                with clock("wait_read"):
+                    loaded = pending.pop(0).result()
                 pending += [reader.submit(c) for c in chunks[i + _AHEAD : i + _AHEAD + 1]]
+            clock.start("check")
             batch = []
             for (rid, p), (it, obs, notes, err) in zip(chunks[i], loaded, strict=True):
                 doc["errors"].pop(rid, None)  # retried now
@@ -380,23 +391,54 @@ def reestimate(
                     batch.append((rid, p, _check_log(it, p, warn, k_seg), obs))
                 except InputError as e:
                     fail(rid, p, str(e))
+            clock.stop()
             groups: dict = {}
             for b in batch:  # same step count and image size share one program
                 cam = b[2].cameras["observation"]
                 groups.setdefault((b[3].vision.shape, cam.height, cam.width), []).append(b)
             for group in groups.values():
                 _run_group(group, prior, params, options, chunk, seed, doc, fail, warn,
-                           whole=len(chunks) > 1)
+                           whole=len(chunks) > 1, clock=clock)
             if out:  # written while the next chunk runs; results are never changed once in
                 if written is not None:
-                    written.result()
+                    with clock("wait_write"):
+                        written.result()
                 snap = {**doc, "results": dict(doc["results"]), "errors": dict(doc["errors"])}
                 written = writer.submit(write_json_atomic, out, snap)
             if progress:
                 progress(len(chunks[i]))
         if written is not None:
-            written.result()
+            with clock("wait_write"):
+                written.result()
     return doc
+
+
+class _Clock:
+    """Sums the seconds of named stages into ``timings`` (a dict; None: times nothing).
+    ``with clock(name):`` times a block; ``start(name)`` ends the stage running and starts
+    ``name``; ``stop()`` ends it."""
+
+    def __init__(self, timings: dict | None):
+        self.timings, self.name, self.t0 = timings, None, 0.0
+
+    def start(self, name: str | None):
+        if self.timings is None:
+            return
+        now = time.perf_counter()
+        if self.name is not None:
+            self.timings[self.name] = self.timings.get(self.name, 0.0) + now - self.t0
+        self.name, self.t0 = name, now
+
+    def stop(self):
+        self.start(None)
+
+    @contextlib.contextmanager
+    def __call__(self, name: str):
+        self.start(name)
+        try:
+            yield
+        finally:
+            self.stop()
 
 
 def _read_checked(path: str):
@@ -525,12 +567,16 @@ def _health(res, i: int) -> dict:
     return h
 
 
-def _run_group(items, prior, params, options, chunk, seed, doc, fail, warn, whole=False):
+def _run_group(items, prior, params, options, chunk, seed, doc, fail, warn, whole=False,
+               clock=None):
     """Fit, pack and filter one group of a chunk and record its results in ``doc``.
     ``whole``: a run of several chunks, where the fit and the packing of a smaller group (the
     last chunk) are padded to the chunk size with copies of its first log, so that they reuse
     the programs of the full chunks instead of compiling their own (at most a chunk of extra
-    work per group); otherwise only the group's real clouds are fitted."""
+    work per group); otherwise only the group's real clouds are fitted. ``clock``: a
+    :class:`_Clock` its stages are timed on."""
+    clock = _Clock(None) if clock is None else clock
+    clock.start("pack")
     n = len(items)
     pad = [items[0]] * (chunk - n if whole else 0)
     inters = [it for _, _, it, _ in items + pad]
@@ -556,11 +602,15 @@ def _run_group(items, prior, params, options, chunk, seed, doc, fail, warn, whol
                                            **settings)[:2])
     warm = ahead.compile_ahead(key, placeholder) if jax.device_count() == 1 else None
     # the schema puts the table at z = 0 and every logged object rests on it
+    clock.start("fit")
     fits = fit_superquadrics(pts, mask, table=True)
+    clock.start("pack")
     pri, models, betas = _log_models(inters, fits, prior, **settings)
     ahead.wait_ahead(warm)
+    clock.start("filter")
     res = run(pri, models)
     res = jax.tree.map(np.asarray, res)
+    clock.start("record")
     means = res.means[:n, :, 3]
     var = res.covs[:n, :, 3, 3]
     for i, (rid, p, it, _) in enumerate(items):
@@ -590,3 +640,4 @@ def _run_group(items, prior, params, options, chunk, seed, doc, fail, warn, whol
         if np.isfinite(it.mass):  # NaN: unknown (the schema refuses a mass <= 0)
             rec["gt_mass"] = float(it.mass)
         doc["results"][rid] = rec
+    clock.stop()
