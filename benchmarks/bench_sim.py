@@ -1,8 +1,11 @@
 """Simulated 5 s MJX pushes per second (physics only, and with the 50 observation images).
 
 The 30 paper30 objects (every object shares one compiled program; sizes and masses are data);
-batch elements cycle through them and push through the centre. Images: mjx.ray on the device
-(primitives and padded ray meshes), in the same run as the physics.
+batch elements cycle through them and push through the centre. Images (``--images``): ``mjx``,
+mjx.ray on the device (primitives and padded ray meshes); ``host``, MuJoCo's ray caster on the
+host, one frame at a time (``rollout.observations(method="cpu")``); ``auto`` (default), what
+``rollout.observations`` picks: mjx on an accelerator, the host caster on a CPU, where mjx.ray
+is slower (65 ms a frame). In the same run as the physics.
 
 ``--robot``: the UR5e + Panda scene as one MJX program (vtcm_jax.sim.robot_mjx: inverse
 kinematics, Cartesian controller, contact force), images from the Panda camera seeing the arm's
@@ -11,6 +14,7 @@ push at a time, host-cast images with the arm) per push on the first ``--cpu-ref
 
     python benchmarks/bench_sim.py [--sizes 1,30,1000] [--duration 5] [--no-images] [--quick]
                                    [--repeats 3] [--robot] [--cpu-ref 30]
+                                   [--images auto|mjx|host]
 """
 
 from __future__ import annotations
@@ -37,6 +41,8 @@ def main(argv=None):
     ap.add_argument("--cpu-ref", type=int, default=30,
                     help="with --robot: CPU MuJoCo robot pushes timed as the reference "
                          "(default 30; 0: none)")
+    ap.add_argument("--images", choices=("auto", "mjx", "host"), default="auto",
+                    help="image caster (default auto: mjx on an accelerator, host on a CPU)")
     a = ap.parse_args(argv)
     sizes = [1, 4] if a.quick else [int(s) for s in a.sizes.split(",")]
     duration = 1.0 if a.quick else a.duration
@@ -94,6 +100,17 @@ def main(argv=None):
             else:
                 cams = rollout.stack_cameras([camera.observation_camera()] * B)
                 tri = scene.RAY_FACES
+            if a.images == "host" or (a.images == "auto" and jax.default_backend() == "cpu"):
+                ri = bench.time_host(lambda r=res, c=cams: jax.block_until_ready(
+                    rollout.observations(group, pb.obj, r, c, method="cpu", arm=a.robot)),
+                    repeats=a.repeats)
+                row.update(images="host", images_run_s=ri,
+                           pushes_per_s_with_images=B / (r_s + ri))
+                print(f"  images (host): run_s={ri:.4g}, pushes_per_s_with_images="
+                      f"{B / (r_s + ri):.4g}", flush=True)
+                jax.clear_caches()
+                continue
+            row.update(images="mjx")
             chunk = rollout.ray_chunk(camera.observation_camera(), tri)
             img = lambda st, rays, obj, q, cams, chunk=chunk: rollout._observations(
                 group, st, rays, obj, q, cams, chunk=chunk, arm=a.robot)
