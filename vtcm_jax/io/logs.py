@@ -455,6 +455,22 @@ def write_interaction(path: str, inter: Interaction) -> str:
 _MISSING = object()
 
 
+def _read_numeric(g, key: str):
+    """A numeric dataset of group ``g`` read through h5py's low-level API (a third of the time
+    of ``g.get(key)[()]``, whose Dataset object costs most of a small read), or None when
+    ``key`` is not such a dataset (missing, a group, another type: the caller's slow path)."""
+    try:
+        did = h5py.h5d.open(g.id, key.encode())
+    except Exception:  # noqa: BLE001 - missing or not a dataset: the slow path names it
+        return None
+    dt = did.dtype
+    if dt.kind not in "biuf" or dt.subdtype is not None:
+        return None
+    out = np.empty(did.shape, dt)
+    did.read(h5py.h5s.ALL, h5py.h5s.ALL, out)
+    return out if out.ndim else out[()]
+
+
 def _read_field(f, fld: Field, file: str, groups: dict):
     """The raw value of ``fld`` in the open file ``f``, its default, or InputError if missing.
     ``groups``: the file's groups by path, filled as they are opened (h5py resolves a path
@@ -471,6 +487,9 @@ def _read_field(f, fld: Field, file: str, groups: dict):
             return v
         what = f"attribute {fld.where}"
     else:
+        v = None if g is None else _read_numeric(g, fld.key)
+        if v is not None:
+            return v
         ds = None if g is None else g.get(fld.key)  # one lookup, not `in` and then `[]`
         if ds is not None:
             if not hasattr(ds, "shape"):
