@@ -88,12 +88,12 @@ def main(argv=None):
         else:
             phys = lambda st, hh, pb: rollout._push_batch(group, st, hh, pb, steps=steps,
                                                           n_sub=n_sub)
-        c_s, r_s = bench.time_jax(phys, group.stacked, group.height, pb, repeats=a.repeats)
+        c_s, r_s, res = bench.time_jax(phys, group.stacked, group.height, pb,
+                                       repeats=a.repeats, output=True)
         bench.record(engine="mjx", batch=B, duration_s=duration, physics_steps=steps * n_sub,
                      compile_s=c_s, run_s=r_s, pushes_per_s=B / r_s)
         row = bench.rows[-1]  # completed below by the image timings (kept if they time out)
         if not a.no_images:
-            res = phys(group.stacked, group.height, pb)
             if a.robot:
                 cams = robot_mjx.cameras(res)
                 tri = scene.RAY_FACES + group.arm_triangles
@@ -101,9 +101,10 @@ def main(argv=None):
                 cams = rollout.stack_cameras([camera.observation_camera()] * B)
                 tri = scene.RAY_FACES
             if a.images == "host" or (a.images == "auto" and jax.default_backend() == "cpu"):
-                ri = bench.time_host(lambda r=res, c=cams: jax.block_until_ready(
-                    rollout.observations(group, pb.obj, r, c, method="cpu", arm=a.robot)),
-                    repeats=a.repeats)
+                host = lambda r=res, c=cams: jax.block_until_ready(
+                    rollout.observations(group, pb.obj, r, c, method="cpu", arm=a.robot))
+                host()  # warm-up: builds each object's CPU model once, as the mjx path compiles
+                ri = bench.time_host(host, repeats=a.repeats)
                 row.update(images="host", images_run_s=ri,
                            pushes_per_s_with_images=B / (r_s + ri))
                 print(f"  images (host): run_s={ri:.4g}, pushes_per_s_with_images="
@@ -115,6 +116,8 @@ def main(argv=None):
             img = lambda st, rays, obj, q, cams, chunk=chunk: rollout._observations(
                 group, st, rays, obj, q, cams, chunk=chunk, arm=a.robot)
             args = (group.stacked, group.rays, pb.obj, res.qpos[:, 1:], cams)
+            print(f"  images: compiling ({B * (res.qpos.shape[1] - 1)} frames, {chunk} a call)",
+                  flush=True)
             # as Bench.time_jax, each part recorded as it ends (kept if a later one times out)
             t0 = time.perf_counter()
             compiled = jax.jit(img).lower(*args).compile()

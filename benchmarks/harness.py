@@ -81,19 +81,21 @@ class Bench:
         )
 
     @staticmethod
-    def time_jax(fn, *args, repeats: int = 5) -> tuple[float, float]:
+    def time_jax(fn, *args, repeats: int = 5, output: bool = False):
         """(compile seconds, median run seconds) of a jitted ``fn``; ``fn`` is lowered and compiled
-        once, then the compiled executable is timed."""
+        once, then the compiled executable is timed. ``output``: also return the warm-up's
+        result (calling ``fn`` again would compile it a second time: a jitted function called
+        inside ``fn`` has its own cache, which lowering ``fn`` does not fill)."""
         t0 = time.perf_counter()
         compiled = jax.jit(fn).lower(*args).compile()
         compile_s = time.perf_counter() - t0
-        jax.block_until_ready(compiled(*args))  # warm-up (allocations)
+        out = jax.block_until_ready(compiled(*args))  # warm-up (allocations)
         ts = []
         for _ in range(repeats):
             t0 = time.perf_counter()
             jax.block_until_ready(compiled(*args))
             ts.append(time.perf_counter() - t0)
-        return compile_s, statistics.median(ts)
+        return (compile_s, statistics.median(ts)) + ((out,) if output else ())
 
     @staticmethod
     def time_host(fn, *args, repeats: int = 1) -> float:
