@@ -35,6 +35,7 @@ from collections.abc import Callable, Iterable
 from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from typing import NamedTuple
 
+import h5py
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -42,6 +43,7 @@ import numpy as np
 from vtcm_jax import filter as F
 from vtcm_jax.errors import InputError
 from vtcm_jax.filter.estimator import estimate_batch, models_from_logs
+from vtcm_jax.io import slab as io_slab
 from vtcm_jax.io.clouds import pad_clouds, unit_warning, validate_cloud
 from vtcm_jax.io.files import check_output_file, write_json_atomic
 from vtcm_jax.io.logs import read_interaction
@@ -461,6 +463,27 @@ def _read_checked(path: str):
         return None, None, [], str(e)
 
 
+def _read_into(path: str, slab, slot: int):
+    """:func:`_read_checked` in a reader process, with the log's observation images written to
+    row ``slot`` of the chunk's ``slab`` (:mod:`vtcm_jax.io.slab`) and replaced by ``slot``
+    in what is returned, so they do not pass through the pipe; a log whose images do not fit
+    the row returns them itself."""
+    it, obs, notes, err = _read_checked(path)
+    if obs is not None and slab is not None and io_slab.write_row(slab, slot, obs.vision):
+        obs = obs._replace(vision=slot)
+    return it, obs, notes, err
+
+
+def _vision_shape(path: str):
+    """``(T, H W)`` of a log's observation images (what a slab row holds), or None."""
+    try:
+        with h5py.File(path, "r") as f:
+            T, H, W = f["/steps/images"].shape
+        return T, H * W
+    except Exception:  # noqa: BLE001 - any unreadable log: no slab, _read_checked reports it
+        return None
+
+
 def _exit_with_parent(parent: int, period: float = 0.5) -> None:
     """Worker initializer: end this reader process when its parent is gone (a killed ``vtcm
     estimate`` would otherwise leave its workers waiting on their task queue for ever: each
@@ -494,11 +517,15 @@ class _Reader:
         self.workers = workers
         self.pool = None
         self.warm = workers in _POOLS and not getattr(_POOLS[workers], "_broken", False)
+        self.shape = None  # a slab row's shape, from the first log read by the workers
+        self.slabs: list = []
 
     def __enter__(self):
         return self
 
     def __exit__(self, *exc):
+        for slab in self.slabs:  # those of chunks not read back (a failed run)
+            io_slab.remove(slab)
         if self.pool is not None and exc[0] is not None:  # a failed run: start afresh next time
             _POOLS.pop(self.workers, None)
             self.pool.shutdown(wait=True, cancel_futures=True)
@@ -527,7 +554,13 @@ class _Reader:
             return fut
         paths = [p for _, p in items]
         size = max(1, len(paths) // (4 * self.workers))
-        return _Gather(self._pool().map(_read_checked, paths, chunksize=size))
+        if self.shape is None:  # (a log that cannot tell: the next chunk's first asks again)
+            self.shape = _vision_shape(paths[0])
+        slab = io_slab.create((len(paths), *self.shape)) if self.shape else None
+        if slab is not None:
+            self.slabs.append(slab)
+        return _Gather(self._pool().map(_read_into, paths, [slab] * len(paths),
+                                        range(len(paths)), chunksize=size), slab)
 
     def read_here(self, items, local: bool = False):
         """The chunk's ``_read_checked`` results, now: by the workers if they are running or
@@ -538,13 +571,20 @@ class _Reader:
 
 
 class _Gather:
-    """``result()`` of a ``ProcessPoolExecutor.map`` iterator, as a list."""
+    """``result()`` of a ``ProcessPoolExecutor.map`` iterator of :func:`_read_into`, as a list
+    of :func:`_read_checked` results (the images taken from the ``slab``)."""
 
-    def __init__(self, it):
-        self.it = it
+    def __init__(self, it, slab=None):
+        self.it, self.slab = it, slab
 
     def result(self):
-        return list(self.it)
+        out = list(self.it)
+        if self.slab is None:
+            return out
+        rows = io_slab.read(self.slab)
+        return [(it, obs._replace(vision=rows[obs.vision])
+                 if obs is not None and isinstance(obs.vision, int) else obs, notes, err)
+                for it, obs, notes, err in out]
 
 
 def _health(res, i: int) -> dict:

@@ -1,0 +1,92 @@
+"""Rows that worker processes hand to their parent through a file on a RAM disk (``/dev/shm``).
+
+A reader process writes a log's observation images into its row of a chunk's slab
+(:func:`write_row`) and returns only the small rest; the parent maps the file (:func:`read`)
+instead of receiving the rows through a pipe. Pickling, sending and unpickling about 200 MB of
+images a chunk of 256 logs cost the parent more than the reading itself. Where there is no RAM
+disk, :func:`create` returns None and callers send the rows as before. A slab file is named for
+the process that made it, so a later run removes the files of a process that died before it
+could (:func:`remove_stale`).
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+import uuid
+from typing import NamedTuple
+
+import numpy as np
+
+RAM_DIR = "/dev/shm"
+PREFIX = "vtcm-slab-"
+
+
+class Slab(NamedTuple):
+    """A slab file: ``shape`` ``(rows, *row shape)`` of ``dtype``."""
+
+    path: str
+    shape: tuple
+    dtype: str
+
+
+def create(shape, dtype: str = "float32") -> Slab | None:
+    """A new slab of ``shape`` (its pages are allocated as rows are written), or None when there
+    is no writable RAM disk or the shape is empty."""
+    shape = tuple(int(n) for n in shape)
+    if not shape or min(shape) <= 0 or not (os.path.isdir(RAM_DIR)
+                                            and os.access(RAM_DIR, os.W_OK)):
+        return None
+    remove_stale()
+    path = os.path.join(RAM_DIR, f"{PREFIX}{os.getpid()}-{uuid.uuid4().hex}")
+    try:
+        np.memmap(path, dtype=dtype, mode="w+", shape=shape).flush()
+    except OSError:  # a full or odd RAM disk: the caller sends the rows itself
+        remove(Slab(path, shape, dtype))
+        return None
+    return Slab(path, shape, dtype)
+
+
+def write_row(slab: Slab, i: int, value) -> bool:
+    """Write row ``i``; False (nothing written) if ``value`` does not fit the row or the file is
+    gone (the parent gave up on the chunk)."""
+    value = np.asarray(value)
+    if value.shape != slab.shape[1:] or value.dtype != np.dtype(slab.dtype):
+        return False
+    try:
+        mm = np.memmap(slab.path, dtype=slab.dtype, mode="r+", shape=slab.shape)
+    except OSError:
+        return False
+    mm[i] = value
+    del mm  # a shared mapping: the parent sees the row without a flush
+    return True
+
+
+def read(slab: Slab) -> np.ndarray:
+    """The slab's rows, mapped read-only; the file is removed (the mapping stays valid)."""
+    mm = np.memmap(slab.path, dtype=slab.dtype, mode="r", shape=slab.shape)
+    remove(slab)
+    return mm
+
+
+def remove(slab: Slab | None) -> None:
+    if slab is not None:
+        try:
+            os.unlink(slab.path)
+        except FileNotFoundError:
+            pass
+
+
+def remove_stale() -> None:
+    """Remove the slab files of processes that no longer run."""
+    for path in glob.glob(os.path.join(RAM_DIR, PREFIX + "*")):
+        try:
+            pid = int(os.path.basename(path)[len(PREFIX):].split("-")[0])
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            try:
+                os.unlink(path)
+            except OSError:
+                pass
+        except (ValueError, OSError):  # not ours, or another user's live process
+            pass
