@@ -6,12 +6,13 @@
 #
 #   bash benchmarks/run_gpu.sh          # GPU sizes; results/*-gpu.json, copied to $OUT/results
 #   bash benchmarks/run_gpu.sh 1        # part 1 (re-estimation, CLI, EMS, roofline)
-#   bash benchmarks/run_gpu.sh 2        # part 2 (MJX robot and free-pusher pushes with images)
-#   bash benchmarks/run_gpu.sh 3        # part 3 (filter, sweep, UKF)
+#   bash benchmarks/run_gpu.sh 2        # part 2 (MJX robot pushes with images)
+#   bash benchmarks/run_gpu.sh 3        # part 3 (free-pusher pushes with images, filter, sweep, UKF)
 #   bash benchmarks/run_gpu.sh quick    # tiny sizes (a smoke test of this script, e.g. on a CPU);
 #                                       # results to $BENCH_RESULTS (default /tmp/vtcm-bench-quick)
 # PYTHON selects the interpreter (default: python). Part 2's robot step reads ROBOT_SIZES
-# (default 1,30,1000) and CPU_REF (default 30), so a later call can finish the sizes one missed.
+# (default 30,1000: on an H100 each size compiles for about 130 s, so 1 does not fit beside them)
+# and CPU_REF (default 30), so a later call can finish the sizes one missed.
 set -uo pipefail
 cd "$(dirname "$0")"
 export PYTHONUNBUFFERED=1 BENCH_AUTOSAVE=1 MUJOCO_GL=${MUJOCO_GL:-disable}
@@ -71,22 +72,23 @@ else
   # part 1 (or full): the end-to-end re-estimation figures first
   if [ "$MODE" = full ] || [ "$MODE" = 1 ]; then
     # 1. batch re-estimation at 1,000/100/1 + the NumPy filter on 1 interaction (host CPU)
-    step 170 reestimate bench_reestimate.py --sizes 1000,100,1 --ref-interactions 1 --repeats 2
+    step 250 reestimate bench_reestimate.py --sizes 1000,100,1 --chunk 256 --ref-interactions 1 \
+      --repeats 2
     # 2. `vtcm estimate` as fresh processes on 1,000 logs, cold and warm compile cache
-    step 150 estimate_cli bench_estimate_cli.py --logs 1000 --chunk 1024
+    step 160 estimate_cli bench_estimate_cli.py --logs 1000 --chunk 256
     # 3. EMS shape fit at 1,024 clouds, SciPy EMS on 2 of them
     step 90 shape bench_shape.py --sizes 1024 --ref-clouds 2 --repeats 2
     # 4. roofline: measured bandwidth / scatter limits and each kernel's fraction
     step 110 roofline roofline.py
   fi
   if [ "$MODE" = full ] || [ "$MODE" = 2 ]; then
-    # 5. MJX robot pushes with device images at 1/30/1000, the CPU MuJoCo robot on 30 beside
-    step 400 sim_robot bench_sim.py --robot --sizes "${ROBOT_SIZES:-1,30,1000}" --repeats 1 \
+    # 5. MJX robot pushes with device images at 30/1000, the CPU MuJoCo robot on 30 beside
+    step 500 sim_robot bench_sim.py --robot --sizes "${ROBOT_SIZES:-30,1000}" --repeats 1 \
       --cpu-ref "${CPU_REF:-30}"
-    # 6. MJX free-pusher pushes with device images at 1/30/1000
-    step 200 sim bench_sim.py --sizes 1,30,1000 --repeats 1
   fi
   if [ "$MODE" = full ] || [ "$MODE" = 3 ]; then
+    # 6. MJX free-pusher pushes with device images at 1/30/1000
+    step 200 sim bench_sim.py --sizes 1,30,1000 --repeats 1
     # 7. dual filter 1/100/1000 + the NumPy filter on 1 interaction
     step 80 filter bench_filter.py --sizes 1,100,1000 --ref-interactions 1
     # 8. sweep over B, C, N (filter + render)
