@@ -34,6 +34,17 @@ def test_no_ram_disk_or_empty_shape_means_no_slab(tmp_path, monkeypatch):
     assert slab.create((0, 3)) is None and slab.create(()) is None
 
 
+def test_a_ram_disk_without_room_means_no_slab_and_no_file(tmp_path, monkeypatch):
+    monkeypatch.setattr(slab, "RAM_DIR", str(tmp_path))
+
+    def full(fd, offset, length):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(os, "posix_fallocate", full)
+    assert slab.create((256, 50, 4096)) is None
+    assert os.listdir(tmp_path) == []
+
+
 def test_stale_slabs_of_dead_processes_are_removed(tmp_path, monkeypatch):
     monkeypatch.setattr(slab, "RAM_DIR", str(tmp_path))
     dead = subprocess.Popen([sys.executable, "-c", "pass"])

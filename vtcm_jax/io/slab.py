@@ -31,20 +31,27 @@ class Slab(NamedTuple):
 
 
 def create(shape, dtype: str = "float32") -> Slab | None:
-    """A new slab of ``shape`` (its pages are allocated as rows are written), or None when there
-    is no writable RAM disk or the shape is empty."""
+    """A new slab of ``shape``, its memory reserved now, or None when there is no writable RAM
+    disk with room for it (a container's ``/dev/shm`` is often 64 MB) or the shape is empty.
+    Reserving up front matters: a sparse file on a full RAM disk would kill the writer with
+    SIGBUS on the first page that does not fit."""
     shape = tuple(int(n) for n in shape)
     if not shape or min(shape) <= 0 or not (os.path.isdir(RAM_DIR)
                                             and os.access(RAM_DIR, os.W_OK)):
         return None
     remove_stale()
-    path = os.path.join(RAM_DIR, f"{PREFIX}{os.getpid()}-{uuid.uuid4().hex}")
+    slab = Slab(os.path.join(RAM_DIR, f"{PREFIX}{os.getpid()}-{uuid.uuid4().hex}"), shape, dtype)
+    nbytes = int(np.prod(shape)) * np.dtype(dtype).itemsize
     try:
-        np.memmap(path, dtype=dtype, mode="w+", shape=shape).flush()
-    except OSError:  # a full or odd RAM disk: the caller sends the rows itself
-        remove(Slab(path, shape, dtype))
+        fd = os.open(slab.path, os.O_CREAT | os.O_EXCL | os.O_RDWR, 0o600)
+        try:
+            os.posix_fallocate(fd, 0, nbytes)
+        finally:
+            os.close(fd)
+    except (OSError, AttributeError):  # no room (or no fallocate): the caller sends the rows
+        remove(slab)
         return None
-    return Slab(path, shape, dtype)
+    return slab
 
 
 def write_row(slab: Slab, i: int, value) -> bool:
