@@ -101,8 +101,8 @@ def main(argv=None):
                 cams = rollout.stack_cameras([camera.observation_camera()] * B)
                 tri = scene.RAY_FACES
             if a.images == "host" or (a.images == "auto" and jax.default_backend() == "cpu"):
-                host = lambda r=res, c=cams: jax.block_until_ready(
-                    rollout.observations(group, pb.obj, r, c, method="cpu", arm=a.robot))
+                host = lambda r=res, c=cams, o=pb.obj: jax.block_until_ready(
+                    rollout.observations(group, o, r, c, method="cpu", arm=a.robot))
                 host()  # warm-up: builds each object's CPU model once, as the mjx path compiles
                 ri = bench.time_host(host, repeats=a.repeats)
                 row.update(images="host", images_run_s=ri,

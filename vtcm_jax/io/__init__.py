@@ -5,13 +5,15 @@
 * :mod:`~vtcm_jax.io.clouds`: point-cloud loading, back-projection, fusion, table removal,
   validation, padding and subsampling;
 * :mod:`~vtcm_jax.io.priors`: mass priors for re-estimation (flat, CM-GP datasets);
-* :mod:`~vtcm_jax.io.files`: atomic writes honouring the umask, ``--out`` checks, XDG folders.
+* :mod:`~vtcm_jax.io.files`: atomic writes honouring the umask, ``--out`` checks, XDG folders;
+* :mod:`~vtcm_jax.io.slab`: rows that reader processes hand over on the RAM disk.
 """
 
 from vtcm_jax.io import clouds as clouds
 from vtcm_jax.io import files as files
 from vtcm_jax.io import logs as logs
 from vtcm_jax.io import priors as priors
+from vtcm_jax.io import slab as slab
 from vtcm_jax.io.clouds import CLOUD_SUFFIXES as CLOUD_SUFFIXES
 from vtcm_jax.io.clouds import EXTENT_RANGE as EXTENT_RANGE
 from vtcm_jax.io.clouds import MIN_POINTS as MIN_POINTS
@@ -31,6 +33,7 @@ from vtcm_jax.io.files import bench_results_dir as bench_results_dir
 from vtcm_jax.io.files import check_output_dir as check_output_dir
 from vtcm_jax.io.files import check_output_file as check_output_file
 from vtcm_jax.io.files import current_umask as current_umask
+from vtcm_jax.io.files import json_lines as json_lines
 from vtcm_jax.io.files import write_json_atomic as write_json_atomic
 from vtcm_jax.io.files import xdg_dir as xdg_dir
 from vtcm_jax.io.logs import CAMERA_FIELDS as CAMERA_FIELDS
@@ -58,3 +61,11 @@ from vtcm_jax.io.priors import FLAT as FLAT
 from vtcm_jax.io.priors import Prior as Prior
 from vtcm_jax.io.priors import load_prior as load_prior
 from vtcm_jax.io.priors import save_gp_dataset as save_gp_dataset
+from vtcm_jax.io.slab import SLAB_DIR as SLAB_DIR
+from vtcm_jax.io.slab import SLAB_PREFIX as SLAB_PREFIX
+from vtcm_jax.io.slab import Slab as Slab
+from vtcm_jax.io.slab import create_slab as create_slab
+from vtcm_jax.io.slab import read_slab as read_slab
+from vtcm_jax.io.slab import remove_slab as remove_slab
+from vtcm_jax.io.slab import remove_stale_slabs as remove_stale_slabs
+from vtcm_jax.io.slab import write_slab_row as write_slab_row

@@ -469,7 +469,7 @@ def _read_into(path: str, slab, slot: int):
     in what is returned, so they do not pass through the pipe; a log whose images do not fit
     the row returns them itself."""
     it, obs, notes, err = _read_checked(path)
-    if obs is not None and slab is not None and io_slab.write_row(slab, slot, obs.vision):
+    if obs is not None and slab is not None and io_slab.write_slab_row(slab, slot, obs.vision):
         obs = obs._replace(vision=slot)
     return it, obs, notes, err
 
@@ -525,7 +525,7 @@ class _Reader:
 
     def __exit__(self, *exc):
         for slab in self.slabs:  # those of chunks not read back (a failed run)
-            io_slab.remove(slab)
+            io_slab.remove_slab(slab)
         if self.pool is not None and exc[0] is not None:  # a failed run: start afresh next time
             _POOLS.pop(self.workers, None)
             self.pool.shutdown(wait=True, cancel_futures=True)
@@ -556,7 +556,7 @@ class _Reader:
         size = max(1, len(paths) // (4 * self.workers))
         if self.shape is None:  # (a log that cannot tell: the next chunk's first asks again)
             self.shape = _vision_shape(paths[0])
-        slab = io_slab.create((len(paths), *self.shape)) if self.shape else None
+        slab = io_slab.create_slab((len(paths), *self.shape)) if self.shape else None
         if slab is not None:
             self.slabs.append(slab)
         return _Gather(self._pool().map(_read_into, paths, [slab] * len(paths),
@@ -581,7 +581,7 @@ class _Gather:
         out = list(self.it)
         if self.slab is None:
             return out
-        rows = io_slab.read(self.slab)
+        rows = io_slab.read_slab(self.slab)
         return [(it, obs._replace(vision=rows[obs.vision])
                  if obs is not None and isinstance(obs.vision, int) else obs, notes, err)
                 for it, obs, notes, err in out]
