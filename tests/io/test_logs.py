@@ -93,12 +93,25 @@ def _corrupt(path, fn):
     (lambda f: f["steps"]["forces"].__setitem__((0, 0), np.inf), "forces contains infinite"),
     (lambda f: f["steps"]["time"].__setitem__(0, np.nan), "/steps/time contains NaN"),
     (lambda f: f["object"].attrs.__delitem__("mass"), "missing attribute /object.mass"),
+    (lambda f: (f["steps"].__delitem__("forces"),
+                f["steps"].create_dataset("forces", data=h5py.Empty("f4"))),
+     "/steps/forces is not numeric"),
+    (lambda f: (f["steps"].__delitem__("forces"), f["steps"].create_group("forces")),
+     "/steps/forces is a group, expected a dataset"),
 ])
 def test_read_rejects_bad_files(tmp_path, fn, msg):
     p = L.write_interaction(str(tmp_path / "a.h5"), _inter())
     _corrupt(p, fn)
     with pytest.raises(InputError, match=msg):
         L.read_interaction(p)
+
+
+def test_big_endian_datasets_read_as_written(tmp_path):
+    a = _inter()
+    p = L.write_interaction(str(tmp_path / "a.h5"), a)
+    _corrupt(p, lambda f: (f["steps"].__delitem__("forces"),
+                           f["steps"].create_dataset("forces", data=a.forces.astype(">f4"))))
+    np.testing.assert_array_equal(L.read_interaction(p).forces, a.forces)
 
 
 def test_read_rejects_non_hdf5(tmp_path):

@@ -464,7 +464,7 @@ def _read_numeric(g, key: str):
     except Exception:  # noqa: BLE001 - missing or not a dataset: the slow path names it
         return None
     dt = did.dtype
-    if dt.kind not in "biuf" or dt.subdtype is not None:
+    if dt.kind not in "biuf" or dt.subdtype is not None or did.shape is None:  # None: empty
         return None
     out = np.empty(did.shape, dt)
     did.read(h5py.h5s.ALL, h5py.h5s.ALL, out)
