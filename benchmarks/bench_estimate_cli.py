@@ -18,8 +18,10 @@ included). Writes estimate_cli-BACKEND.json outside the source tree (harness.Ben
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -46,6 +48,17 @@ def _run(cmd, env) -> tuple[float, int, str]:
     return time.perf_counter() - t0, p.returncode, p.stderr[-2000:]
 
 
+def _stages(stderr: str) -> dict:
+    """``vtcm estimate --timings``' line as ``{stage_s: seconds}`` (empty if absent)."""
+    line = next((ln for ln in stderr.splitlines()[::-1] if ln.startswith("vtcm: timings")), "")
+    out = {}
+    for part in re.split(r"[,;] ", line.split(": ", 2)[-1]) if line else []:
+        name, _, v = part.rpartition(" ")
+        with contextlib.suppress(ValueError):
+            out[name.replace(" ", "_") + "_s"] = float(v)
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -69,7 +82,8 @@ def main(argv=None):
         env.pop("VTCM_NO_CACHE", None)
         for run in ("cold", "warm"):
             out = os.path.join(tmp, f"{run}.json")
-            cmd = [sys.executable, "-m", "vtcm_jax.cli", "estimate", logdir, "--out", out]
+            cmd = [sys.executable, "-m", "vtcm_jax.cli", "estimate", logdir, "--out", out,
+                   "--timings"]
             if a.chunk:
                 cmd += ["--chunk", str(a.chunk)]
             wall, rc, err = _run(cmd, env)
@@ -80,7 +94,7 @@ def main(argv=None):
             n = len(doc["results"])
             assert n == a.logs and not doc["errors"], doc["errors"]
             b.record(kind="estimate_cli", run=run, logs=n, wall_s=wall,
-                     interactions_per_s=n / wall, chunk=a.chunk)
+                     interactions_per_s=n / wall, chunk=a.chunk, **_stages(err))
             print(f"{run}: {n} logs in {wall:.1f} s ({n / wall:.1f} /s)", flush=True)
     b.save()
 

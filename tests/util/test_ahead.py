@@ -50,9 +50,10 @@ def test_reestimation_is_unchanged_by_compiling_ahead(tmp_path, monkeypatch, fre
     run = lambda: reestimate.reestimate(paths, prior=Prior("flat"), chunk=4, seed=3,
                                         read_workers=0)
     with_ahead = run()
-    # the EMS rounds below the batch bucket, the finish and the filter were warmed once each
+    # the whole fit and the filter on copies of the first log (reestimate._warm_start), the EMS
+    # rounds below the batch bucket and the finish were warmed once each
     kinds = sorted({k[0] for k in fresh})
-    assert kinds == ["em_round", "estimate_batch", "polish_finish"], fresh
+    assert kinds == ["em_round", "estimate_batch", "fit", "polish_finish"], fresh
     assert ahead.compile_ahead(next(iter(fresh)), lambda: 1) is None
     monkeypatch.setenv(ahead.ENV_AHEAD, "0")
     without = run()

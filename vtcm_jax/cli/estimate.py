@@ -79,7 +79,30 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed (integer >= 0, default 0)")
     p.add_argument("--force", action="store_true",
                    help="discard the results in --out if they were made with other settings")
+    p.add_argument("--timings", action="store_true",
+                   help="print to stderr the seconds of each stage of this process (start-up "
+                        "before the first log is read, waiting for the readers, checks, EMS "
+                        "fit, packing, filter, records, waiting for the JSON writer)")
     p.set_defaults(func=run)
+
+
+def _since_process_start() -> float | None:
+    """Seconds since this process started (Linux /proc; None elsewhere)."""
+    try:
+        with open("/proc/self/stat") as f:
+            start = int(f.read().rsplit(")", 1)[1].split()[19])  # field 22: ticks after boot
+        with open("/proc/uptime") as f:
+            up = float(f.read().split()[0])
+        return up - start / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _timings_line(t: dict, setup: float | None, total: float | None) -> str:
+    parts = ([f"setup {setup:.2f}"] if setup is not None else []) + [
+        f"{k} {v:.2f}" for k, v in t.items()]
+    return "vtcm: timings (s): " + ", ".join(parts) + (
+        f"; process total {total:.2f}" if total is not None else "")
 
 
 def _collect(items) -> list[str]:
@@ -131,6 +154,8 @@ def run(args) -> int:
         bars[0].update(n)
         bars[0].set_description("estimate")
 
+    timings = {} if args.timings else None
+    setup = _since_process_start() if args.timings else None
     try:
         doc = reestimate(
             paths,
@@ -144,10 +169,13 @@ def run(args) -> int:
             progress=progress,
             on_error=on_error,
             on_warning=on_warning,
+            timings=timings,
         )
     finally:
         for b in bars:
             b.close()
+    if timings is not None:
+        print(_timings_line(timings, setup, _since_process_start()), file=sys.stderr)
     res = doc["results"]
     print(f"{len(res)} interactions estimated, {len(failed)} failed -> {args.out}")
     gts = [(r["mass_mean"], r["gt_mass"]) for r in res.values() if "gt_mass" in r]

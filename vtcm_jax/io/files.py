@@ -52,24 +52,35 @@ def atomic_write(path: str, write: Callable[[str], None], *, suffix: str = "") -
     return path
 
 
-def json_lines(doc, depth: int = 2, indent: str = "") -> str:
+def json_lines(doc, depth: int = 2, indent: str = "", memo: dict | None = None) -> str:
     """``doc`` as JSON with the dicts of its first ``depth`` levels one entry per line and
     everything deeper on one line each (a results file: one record per line). Deeper values go
-    through the json module's C encoder, which ``indent`` would turn off (3x slower)."""
+    through the json module's C encoder, which ``indent`` would turn off (3x slower).
+
+    ``memo``: a dict kept between calls in which each one-line value's text is stored with the
+    value; a value that is the same object as last time is not encoded again (a results file
+    rewritten after every chunk encodes each record once). Such values must not be changed in
+    place between calls."""
     if depth <= 0 or not isinstance(doc, dict) or not doc:
-        return json.dumps(doc)
+        if memo is None or not isinstance(doc, dict | list):
+            return json.dumps(doc)
+        hit = memo.get(id(doc))
+        if hit is None or hit[0] is not doc:  # the value is held, so its id is not reused
+            hit = memo[id(doc)] = (doc, json.dumps(doc))
+        return hit[1]
     inner = indent + " "
-    items = ",\n".join(f"{inner}{json.dumps(str(k))}: {json_lines(v, depth - 1, inner)}"
+    items = ",\n".join(f"{inner}{json.dumps(str(k))}: {json_lines(v, depth - 1, inner, memo)}"
                         for k, v in doc.items())
     return "{\n" + items + "\n" + indent + "}"
 
 
-def write_json_atomic(path: str, doc) -> str:
-    """Write ``doc`` as JSON (:func:`json_lines`) to ``path`` with :func:`atomic_write`."""
+def write_json_atomic(path: str, doc, memo: dict | None = None) -> str:
+    """Write ``doc`` as JSON (:func:`json_lines`, with its ``memo``) to ``path`` with
+    :func:`atomic_write`."""
 
     def write(tmp):
         with open(tmp, "w") as f:
-            f.write(json_lines(doc))
+            f.write(json_lines(doc, memo=memo))
             f.write("\n")
 
     return atomic_write(path, write, suffix=".json")

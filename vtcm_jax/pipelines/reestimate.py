@@ -366,12 +366,18 @@ def reestimate(
         on_start(len(items), len(items) - len(todo))
     chunks = [todo[c0 : c0 + chunk] for c0 in range(0, len(todo), chunk)]
     clock = _Clock(timings)
+    memo: dict = {}  # each record's JSON text, encoded once (records never change once in)
     with _Reader(read_workers, len(chunks), len(todo)) as reader, \
             ThreadPoolExecutor(1) as writer:
-        # the next chunks read meanwhile (two ahead, so the readers never wait for this one)
+        # the first chunk is queued first, then the next ones (two ahead, so the readers never
+        # wait for the filter), which read while the first is estimated
+        first = reader.first(chunks[0]) if chunks else None
         pending = [reader.submit(c) for c in chunks[1:1 + _AHEAD]]
+        # meanwhile the programs compile, on copies of the first log
+        warm_fit = (_warm_start(chunks[0][0][1], prior, params, options, chunk, seed,
+                                len(chunks) > 1) if chunks else None)
         with clock("wait_read"):
-            loaded = reader.read_here(chunks[0]) if chunks else []
+            loaded = first.result() if chunks else []
         written = None
         for i in range(len(chunks)):
             if i > 0:
@@ -400,13 +406,13 @@ def reestimate(
                 groups.setdefault((b[3].vision.shape, cam.height, cam.width), []).append(b)
             for group in groups.values():
                 _run_group(group, prior, params, options, chunk, seed, doc, fail, warn,
-                           whole=len(chunks) > 1, clock=clock)
+                           whole=len(chunks) > 1, clock=clock, warm_fit=warm_fit)
             if out:  # written while the next chunk runs; results are never changed once in
                 if written is not None:
                     with clock("wait_write"):
                         written.result()
                 snap = {**doc, "results": dict(doc["results"]), "errors": dict(doc["errors"])}
-                written = writer.submit(write_json_atomic, out, snap)
+                written = writer.submit(write_json_atomic, out, snap, memo)
             if progress:
                 progress(len(chunks[i]))
         if written is not None:
@@ -562,12 +568,29 @@ class _Reader:
         return _Gather(self._pool().map(_read_into, paths, [slab] * len(paths),
                                         range(len(paths)), chunksize=size), slab)
 
+    def first(self, items):
+        """A future-like of the first chunk's ``_read_checked`` results: queued to the workers
+        if they are running or the chunk is large, else read in this process when its
+        ``result()`` is asked for (after the next chunks are queued, so the workers start
+        meanwhile)."""
+        if self.workers and (self.warm or len(items) >= _MANY):
+            return self.submit(items)
+        return _Here(items)
+
     def read_here(self, items, local: bool = False):
         """The chunk's ``_read_checked`` results, now: by the workers if they are running or
         the chunk is large, else in this process."""
-        if self.workers and not local and (self.warm or len(items) >= _MANY):
-            return self.submit(items).result()
-        return [_read_checked(p) for _, p in items]
+        return (self.first(items) if not local else _Here(items)).result()
+
+
+class _Here:
+    """A chunk read in this process when its ``result()`` is asked for."""
+
+    def __init__(self, items):
+        self.items = items
+
+    def result(self):
+        return [_read_checked(p) for _, p in self.items]
 
 
 class _Gather:
@@ -607,48 +630,116 @@ def _health(res, i: int) -> dict:
     return h
 
 
-def _run_group(items, prior, params, options, chunk, seed, doc, fail, warn, whole=False,
-               clock=None):
-    """Fit, pack and filter one group of a chunk and record its results in ``doc``.
+_FITTER: list = []  # the thread that drives the shape fits, made on first use
+
+
+def _fitter() -> ThreadPoolExecutor:
+    if not _FITTER:
+        _FITTER.append(ThreadPoolExecutor(1, thread_name_prefix="vtcm-fit"))
+    return _FITTER[0]
+
+
+class _Group:
+    """One group of a chunk (same step count and image size), packed for its fit and filter.
     ``whole``: a run of several chunks, where the fit and the packing of a smaller group (the
     last chunk) are padded to the chunk size with copies of its first log, so that they reuse
     the programs of the full chunks instead of compiling their own (at most a chunk of extra
-    work per group); otherwise only the group's real clouds are fitted. ``clock``: a
-    :class:`_Clock` its stages are timed on."""
+    work per group); otherwise only the group's real clouds are fitted."""
+
+    def __init__(self, items, prior, params, options, chunk, seed, whole=False):
+        self.n, self.prior, self.params, self.options, self.chunk = (
+            len(items), prior, params, options, chunk)
+        padded = items + [items[0]] * (chunk - len(items) if whole else 0)
+        self.inters = [it for _, _, it, _ in padded]
+        self.base_obs = [o for *_, o in padded]
+        ids = [rid for rid, _, _, _ in padded]
+        self.pts, self.mask = pad_clouds([it.cloud for it in self.inters])
+        self.keys = pad_leading(log_keys(seed, ids), chunk)
+        self.settings = dict(n_points=CLOUD_POINTS, seed=seed, pusher_radius=None, ids=ids)
+        self.obs = None
+
+    def fit(self):
+        """The EMS fits (the schema puts the table at z = 0 and every logged object rests on
+        it)."""
+        return fit_superquadrics(self.pts, self.mask, table=True)
+
+    def pack_observations(self):
+        self.obs = jax.tree.map(jnp.asarray, _log_observations(self.inters, self.base_obs))
+
+    def models(self, fits):
+        """``(priors, models, betas)`` given the fits."""
+        return _log_models(self.inters, fits, self.prior, **self.settings)
+
+    def run(self, pri, models):
+        """The compiled filter on the packed observations."""
+        options, chunk = self.options, self.chunk
+
+        def fn(pri, obs, models, keys, params):  # the compiled entry point, options fixed
+            return estimate_batch(pri, obs, models, params, keys=keys, options=options)
+
+        args = (pad_leading(jax.tree.map(jnp.asarray, pri), chunk),
+                pad_leading(self.obs, chunk), pad_leading(models, chunk), self.keys)
+        if jax.device_count() > 1:  # split the chunk over every device (and host)
+            return sharding.map_sharded(fn, args, (self.params,))
+        return fn(*args, self.params)
+
+    def filter_ahead(self):
+        """The filter compiled ahead (:mod:`vtcm_jax.util.ahead`) on placeholder fits, or None."""
+        if jax.device_count() > 1:
+            return None
+        key = ("estimate_batch", self.chunk, jax.tree.map(np.shape, self.obs), self.options)
+        return ahead.compile_ahead(key, lambda: self.run(
+            *self.models(_placeholder_fits(len(self.inters)))[:2]))
+
+
+def _warm_start(path, prior, params, options, chunk, seed, whole):
+    """Compile ahead (:mod:`vtcm_jax.util.ahead`) the fit and the filter of a chunk of copies
+    of the log ``path`` (the run's first), so that a cold process compiles while its readers
+    start and read the first chunk. Returns the fit's future (None if not run): the real fit
+    waits for it, which would otherwise compile the same programs beside it."""
+    if not ahead.ahead_enabled() or chunk < 2:
+        return None
+    it, obs, _, err = _read_checked(path)
+    if err is not None:
+        return None
+    try:
+        it = _check_log(it, path, lambda msg: None)
+    except InputError:
+        return None
+    group = _Group([("", path, it, obs)], prior, params, options, chunk, seed, whole=True)
+    fit = ahead.compile_ahead(("fit", group.pts.shape), group.fit)
+    one = _log_observations([it], [obs])  # the chunk's are copies of it
+    group.obs = jax.tree.map(lambda a: jnp.repeat(jnp.asarray(a), chunk, 0), one)
+    group.filter_ahead()
+    return fit
+
+
+def _fit_after(warm, group):
+    ahead.wait_ahead(warm)
+    return group.fit()
+
+
+def _run_group(items, prior, params, options, chunk, seed, doc, fail, warn, whole=False,
+               clock=None, warm_fit=None):
+    """Fit, pack and filter one group of a chunk (:class:`_Group`) and record its results in
+    ``doc``. ``clock``: a :class:`_Clock` its stages are timed on; ``warm_fit``: the
+    :func:`_warm_start` future the fit waits for."""
     clock = _Clock(None) if clock is None else clock
     clock.start("pack")
     n = len(items)
-    pad = [items[0]] * (chunk - n if whole else 0)
-    inters = [it for _, _, it, _ in items + pad]
-    ids = [rid for rid, _, _, _ in items + pad]
-    pts, mask = pad_clouds([it.cloud for it in inters])
-    obs = jax.tree.map(jnp.asarray, _log_observations(inters, [o for *_, o in items + pad]))
-    keys = pad_leading(log_keys(seed, ids), chunk)
-    settings = dict(n_points=CLOUD_POINTS, seed=seed, pusher_radius=None, ids=ids)
-
-    def fn(pri, obs, models, keys, params):  # the compiled entry point, options fixed
-        return estimate_batch(pri, obs, models, params, keys=keys, options=options)
-
-    def run(pri, models):
-        args = (pad_leading(jax.tree.map(jnp.asarray, pri), chunk), pad_leading(obs, chunk),
-                pad_leading(models, chunk), keys)
-        if jax.device_count() > 1:  # split the chunk over every device (and host)
-            return sharding.map_sharded(fn, args, (params,))
-        return fn(*args, params)
-
-    # the filter compiles while the shapes are fitted (util.ahead), on placeholder shapes
-    key = ("estimate_batch", chunk, jax.tree.map(np.shape, obs), options)
-    placeholder = lambda: run(*_log_models(inters, _placeholder_fits(len(inters)), prior,
-                                           **settings)[:2])
-    warm = ahead.compile_ahead(key, placeholder) if jax.device_count() == 1 else None
-    # the schema puts the table at z = 0 and every logged object rests on it
+    group = _Group(items, prior, params, options, chunk, seed, whole)
+    # the fit (device rounds driven from a thread that mostly waits) runs while the host packs
+    # the observations and the filter compiles on placeholder shapes (util.ahead)
+    fitting = _fitter().submit(_fit_after, warm_fit, group)
+    group.pack_observations()
+    warm = group.filter_ahead()
     clock.start("fit")
-    fits = fit_superquadrics(pts, mask, table=True)
+    fits = fitting.result()
     clock.start("pack")
-    pri, models, betas = _log_models(inters, fits, prior, **settings)
+    pri, models, betas = group.models(fits)
     ahead.wait_ahead(warm)
     clock.start("filter")
-    res = run(pri, models)
+    res = group.run(pri, models)
     res = jax.tree.map(np.asarray, res)
     clock.start("record")
     means = res.means[:n, :, 3]
