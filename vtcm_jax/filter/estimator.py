@@ -28,6 +28,7 @@ from vtcm_jax.filter import dual as F
 from vtcm_jax.filter import observation
 from vtcm_jax.geometry.camera import Camera, stack_cameras
 from vtcm_jax.util import compile_cache
+from vtcm_jax.util.padding import stack_rows
 
 
 class InteractionModel(NamedTuple):
@@ -98,7 +99,7 @@ def observations_from_logs(inters, *, occlusion: bool = True, more_occluded=None
     with the same tare; the logs' ``images`` are then not read)."""
     if base is None:
         base = [unmasked_observations(it, offline=offline) for it in inters]
-    obs = F.Observations(*(np.stack(a) for a in zip(*base, strict=True)))
+    obs = F.Observations(*(stack_rows(a) for a in zip(*base, strict=True)))
     B, T = obs.touch_valid.shape
     occluded = None
     if occlusion:

@@ -35,6 +35,7 @@ from vtcm_jax.util.padding import fixed_size_cloud as fixed_size_cloud
 from vtcm_jax.util.padding import next_pow2 as next_pow2
 from vtcm_jax.util.padding import pad_leading as pad_leading
 from vtcm_jax.util.padding import pad_to_multiple as pad_to_multiple
+from vtcm_jax.util.padding import stack_rows as stack_rows
 from vtcm_jax.util.sharding import AXIS as AXIS
 from vtcm_jax.util.sharding import batch_mesh as batch_mesh
 from vtcm_jax.util.sharding import initialize_distributed as initialize_distributed

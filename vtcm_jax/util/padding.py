@@ -25,6 +25,24 @@ def capacity(n: int, *, minimum: int = MIN_CAPACITY) -> int:
     return max(int(minimum), next_pow2(n))
 
 
+def stack_rows(arrays) -> np.ndarray:
+    """``np.stack(arrays)``, without a copy where they are consecutive rows of one array (a
+    chunk's images, as the reader processes leave them in a slab: :mod:`vtcm_jax.io.slab`):
+    that array's slice is returned instead."""
+    a0 = arrays[0]
+    base = getattr(a0, "base", None)
+    if (isinstance(base, np.ndarray) and base.ndim == a0.ndim + 1 and base.shape[1:] == a0.shape
+            and base.dtype == a0.dtype and base.strides[1:] == a0.strides
+            and all(getattr(a, "base", None) is base for a in arrays)):
+        step, at = base.strides[0], base.__array_interface__["data"][0]
+        addr = [a.__array_interface__["data"][0] - at for a in arrays]
+        i0 = addr[0] // step if step > 0 else -1
+        if (step > 0 and addr == [(i0 + k) * step for k in range(len(arrays))]
+                and 0 <= i0 and i0 + len(arrays) <= base.shape[0]):
+            return base[i0 : i0 + len(arrays)]
+    return np.stack(arrays)
+
+
 def pad_leading(tree, n: int):
     """Pad the leading axis of every leaf of ``tree`` to ``n`` by repeating its last element
     (padding lanes compute a copy of real work, so they never produce NaN); ``n`` must not be
