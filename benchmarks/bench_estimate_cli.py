@@ -67,6 +67,8 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--chunk", type=int, default=None, help="--chunk of vtcm estimate")
     ap.add_argument("--tmp", default=None, help="folder for the logs (default: a temporary one)")
+    ap.add_argument("--no-timings", action="store_true",
+                    help="run without --timings (a vtcm_jax older than that option)")
     a = ap.parse_args(argv)
     b = Bench("estimate_cli")
     model, obs, truth = S.make_interactions(jax.random.PRNGKey(7), min(a.unique, a.logs),
@@ -82,8 +84,8 @@ def main(argv=None):
         env.pop("VTCM_NO_CACHE", None)
         for run in ("cold", "warm"):
             out = os.path.join(tmp, f"{run}.json")
-            cmd = [sys.executable, "-m", "vtcm_jax.cli", "estimate", logdir, "--out", out,
-                   "--timings"]
+            cmd = [sys.executable, "-m", "vtcm_jax.cli", "estimate", logdir, "--out", out]
+            cmd += [] if a.no_timings else ["--timings"]
             if a.chunk:
                 cmd += ["--chunk", str(a.chunk)]
             wall, rc, err = _run(cmd, env)

@@ -50,10 +50,9 @@ def test_reestimation_is_unchanged_by_compiling_ahead(tmp_path, monkeypatch, fre
     run = lambda: reestimate.reestimate(paths, prior=Prior("flat"), chunk=4, seed=3,
                                         read_workers=0)
     with_ahead = run()
-    # the fit's programs and the filter on copies of the first log (reestimate._warm_start)
-    # were warmed once each
+    # the EMS rounds below the batch bucket, the finish and the filter were warmed once each
     kinds = sorted({k[0] for k in fresh})
-    assert kinds == ["em_round", "estimate_batch", "polish_finish", "prepare"], fresh
+    assert kinds == ["em_round", "estimate_batch", "polish_finish"], fresh
     assert ahead.compile_ahead(next(iter(fresh)), lambda: 1) is None
     monkeypatch.setenv(ahead.ENV_AHEAD, "0")
     without = run()
@@ -61,25 +60,3 @@ def test_reestimation_is_unchanged_by_compiling_ahead(tmp_path, monkeypatch, fre
         got = with_ahead["results"][rid]
         np.testing.assert_array_equal(got["mass_trajectory"], rec["mass_trajectory"])
         np.testing.assert_array_equal(got["shape"], rec["shape"])
-
-
-def test_compile_fit_ahead_warms_every_program_the_fit_then_calls(fresh, monkeypatch):
-    from vtcm_jax.shape import fit as shape_fit
-
-    rng = np.random.default_rng(0)
-    pts = (rng.uniform(-1, 1, (3, 700, 3)) * [0.04, 0.03, 0.05] + [0, 0, 0.05]).astype(np.float32)
-    futs = shape_fit.compile_fit_ahead(3, 1024, table=True)  # 700 points: 1,024 slots
-    for f in futs:
-        f.result()
-    warmed = set(fresh)
-    # batch bucket 4: prepare, rounds of buckets 4 and 1, polish (700 > MAX_POINTS points)
-    assert sorted(k[0] for k in warmed) == ["em_round", "em_round", "polish_finish", "prepare"]
-    asked = []
-    real_wait = ahead.wait_key
-    monkeypatch.setattr(ahead, "wait_key", lambda k: asked.append(k) or real_wait(k))
-    fit = shape_fit.fit_superquadrics(pts, table=True)
-    assert asked and set(asked) <= warmed, set(asked) - warmed
-    assert {k[0] for k in asked} == {"prepare", "em_round", "polish_finish"}
-    monkeypatch.setenv(ahead.ENV_AHEAD, "0")  # the same fit without the warm-up
-    again = shape_fit.fit_superquadrics(pts, table=True)
-    np.testing.assert_array_equal(np.asarray(fit.scale), np.asarray(again.scale))

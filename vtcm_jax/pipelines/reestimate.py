@@ -49,11 +49,10 @@ from vtcm_jax.io.files import check_output_file, write_json_atomic
 from vtcm_jax.io.logs import read_interaction
 from vtcm_jax.io.priors import Prior
 from vtcm_jax.shape import fit_superquadrics
-from vtcm_jax.shape.fit import compile_fit_ahead
 from vtcm_jax.shape.segmentation import object_cloud
 from vtcm_jax.sim import robots
 from vtcm_jax.util import ahead, sharding
-from vtcm_jax.util.padding import capacity, fixed_size_cloud, pad_leading
+from vtcm_jax.util.padding import fixed_size_cloud, pad_leading
 from vtcm_jax.version import __version__
 
 __all__ = ["stable_ids", "run_settings", "open_results", "log_key", "build_inputs",
@@ -374,9 +373,6 @@ def reestimate(
         # wait for the filter), which read while the first is estimated
         first = reader.first(chunks[0]) if chunks else None
         pending = [reader.submit(c) for c in chunks[1:1 + _AHEAD]]
-        # meanwhile the programs compile, on copies of the first log
-        if chunks:
-            _warm_start(chunks[0][0][1], prior, params, options, chunk, seed)
         with clock("wait_read"):
             loaded = first.result() if chunks else []
         written = None
@@ -684,36 +680,13 @@ class _Group:
             return sharding.map_sharded(fn, args, (self.params,))
         return fn(*args, self.params)
 
-    def filter_key(self):
-        return ("estimate_batch", self.chunk, jax.tree.map(np.shape, self.obs), self.options)
-
     def filter_ahead(self):
         """The filter compiled ahead (:mod:`vtcm_jax.util.ahead`) on placeholder fits, or None."""
         if jax.device_count() > 1:
             return None
-        return ahead.compile_ahead(self.filter_key(), lambda: self.run(
+        key = ("estimate_batch", self.chunk, jax.tree.map(np.shape, self.obs), self.options)
+        return ahead.compile_ahead(key, lambda: self.run(
             *self.models(_placeholder_fits(len(self.inters)))[:2]))
-
-
-def _warm_start(path, prior, params, options, chunk, seed):
-    """Compile ahead (:mod:`vtcm_jax.util.ahead`, all at once) the fit's programs and the
-    filter of a chunk of copies of the log ``path`` (the run's first), so that a cold process
-    compiles while its readers start and read the first chunk; the real calls wait for any
-    still compiling (:func:`vtcm_jax.util.ahead.wait_key`)."""
-    if not ahead.ahead_enabled() or chunk < 2:
-        return
-    it, obs, _, err = _read_checked(path)
-    if err is not None:
-        return
-    try:
-        it = _check_log(it, path, lambda msg: None)
-    except InputError:
-        return
-    compile_fit_ahead(chunk, capacity(len(it.cloud)), table=True)
-    group = _Group([("", path, it, obs)], prior, params, options, chunk, seed, whole=True)
-    one = _log_observations([it], [obs])  # the chunk's are copies of it
-    group.obs = jax.tree.map(lambda a: jnp.repeat(jnp.asarray(a), chunk, 0), one)
-    group.filter_ahead()
 
 
 def _run_group(items, prior, params, options, chunk, seed, doc, fail, warn, whole=False,
@@ -734,7 +707,6 @@ def _run_group(items, prior, params, options, chunk, seed, doc, fail, warn, whol
     clock.start("pack")
     pri, models, betas = group.models(fits)
     ahead.wait_ahead(warm)
-    ahead.wait_key(group.filter_key())  # compiled ahead by _warm_start
     clock.start("filter")
     res = group.run(pri, models)
     res = jax.tree.map(np.asarray, res)

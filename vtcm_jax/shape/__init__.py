@@ -36,7 +36,6 @@ from vtcm_jax.shape.ems import prepare as prepare
 from vtcm_jax.shape.ems import start_carry as start_carry
 from vtcm_jax.shape.fit import batched_fitter as batched_fitter
 from vtcm_jax.shape.fit import check_options as check_options
-from vtcm_jax.shape.fit import compile_fit_ahead as compile_fit_ahead
 from vtcm_jax.shape.fit import fit_superquadric as fit_superquadric
 from vtcm_jax.shape.fit import fit_superquadrics as fit_superquadrics
 from vtcm_jax.shape.fit import fit_to_dict as fit_to_dict

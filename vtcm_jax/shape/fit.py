@@ -35,8 +35,6 @@ from vtcm_jax.shape.ems import (
     N_STATS,
     POLISH_ITERS,
     ROUND_ITERS,
-    Carry,
-    Cloud,
     Options,
     SuperquadricFit,
     em_round,
@@ -82,7 +80,6 @@ def _run_round(data, state, active, n_iters, w0, tol, opts, top, warm=None):
     n = active.size
     size = _round_bucket(n, top)
     ahead.wait_ahead((warm or {}).pop(size, None))
-    ahead.wait_key(_round_key(size, data.xs.shape[1:], opts, n_iters))
     lanes = np.concatenate([active, np.full(size - n, active[0])])
     c = _take(state, lanes)
     c = c._replace(done=np.where(np.arange(lanes.size) < n, c.done, True))
@@ -95,7 +92,7 @@ def _warm_rounds(data, state, n_iters, w0, tol, opts, top) -> dict:
     finish), compiled ahead (:mod:`vtcm_jax.util.ahead`) on lanes that are all done."""
     warm, s = {}, top // 4
     while s >= 1:
-        key = _round_key(s, data.xs.shape[1:], opts, n_iters)
+        key = ("em_round", s, data.xs.shape[1:], opts, n_iters)
         if ahead.ahead_wanted(key):  # copies: the caller's arrays change as the rounds run
             lanes = np.zeros(s, np.int64)
             c = _take(state, lanes)._replace(done=np.ones(s, bool))
@@ -103,18 +100,6 @@ def _warm_rounds(data, state, n_iters, w0, tol, opts, top) -> dict:
                 _round, _take(data, lanes), c, n_iters, w0, tol, opts=opts))
         s //= 4
     return warm
-
-
-def _round_key(size, xs_shape, opts, n_iters):
-    return ("em_round", size, tuple(xs_shape), opts, n_iters)
-
-
-def _polish_key(size, xs_shape, opts, polish_iters):
-    return ("polish_finish", size, tuple(xs_shape), opts, polish_iters)
-
-
-def _prepare_key(shape, opts):
-    return ("prepare", tuple(shape), opts)
 
 
 def _fit_rounds(points, mask, w0, table_z, tol, opts: Options, *, round_iters: int,
@@ -133,7 +118,6 @@ def _fit_rounds(points, mask, w0, table_z, tol, opts: Options, *, round_iters: i
     if Bb > B:  # pad the batch with copies of its first cloud (their jobs never run)
         points = np.concatenate([points, np.repeat(points[:1], Bb - B, 0)])
         mask = np.concatenate([mask, np.repeat(mask[:1], Bb - B, 0)])
-    ahead.wait_key(_prepare_key(points.shape, opts))
     cl, theta0, sigma2 = _prepare(jnp.asarray(points), jnp.asarray(mask), table_z, opts=opts)
     full = jax.tree.map(np.asarray, cl)
     coarse, polish = full, np.zeros(Bb, bool)
@@ -151,7 +135,7 @@ def _fit_rounds(points, mask, w0, table_z, tol, opts: Options, *, round_iters: i
     shape2 = lambda a: a.reshape((Bb, nS) + a.shape[1:])
     warm = _warm_rounds(coarse, jobs, round_iters, w0, tol, opts, Bb)
     p_iters = polish_iters if polish.any() else 0
-    key, warm_polish = _polish_key(Bb, full.xs.shape[1:], opts, p_iters), None
+    key, warm_polish = ("polish_finish", Bb, full.xs.shape[1:], opts, p_iters), None
     if ahead.ahead_wanted(key):  # the finish too, on the starts as they are now
         best = pick_best(shape2(ll), jax.tree.map(shape2, jobs), shape2(ran))
         warm_polish = ahead.compile_ahead(key, functools.partial(
@@ -172,62 +156,10 @@ def _fit_rounds(points, mask, w0, table_z, tol, opts: Options, *, round_iters: i
     ahead.drop_ahead(warm.values())  # buckets this fit did not reach
     best = pick_best(shape2(ll), jax.tree.map(shape2, jobs), shape2(ran))
     ahead.wait_ahead(warm_polish)
-    ahead.wait_key(key)
     fit = _polish_finish(cl, best, jnp.asarray(polish), w0, tol, opts=opts,
                          polish_iters=p_iters)
     return (jax.tree.map(lambda a: a[:B], fit), shape2(ll)[:B], shape2(stats)[:B],
             shape2(ran)[:B])
-
-
-def compile_fit_ahead(batch: int, width: int, *, outlier_ratio: float = 0.1, pose: str = "yaw",
-                      table: bool | str = "auto", max_points: int | None = MAX_POINTS,
-                      **options) -> list:
-    """Compile ahead, all at once (:mod:`vtcm_jax.util.ahead`, background threads), every
-    program that :func:`fit_superquadrics` (same options) may call for ``batch`` clouds packed
-    ``width`` slots wide (the :func:`vtcm_jax.util.padding.capacity` of the largest): prepare,
-    the round of every batch bucket and polish + finish, on placeholder clouds whose runs are
-    all done, so each costs its compile and little else. A fit of that shape then waits for
-    any of them still compiling instead of compiling it beside it; one fit alone compiles them
-    one after the other. Returns the futures (none where compiling ahead is off or done)."""
-    if not ahead.ahead_enabled():
-        return []
-    options = dict(options)
-    round_iters = max(int(options.pop("round_iters", ROUND_ITERS)), 1)
-    polish_iters = max(int(options.pop("polish_iters", POLISH_ITERS)), 0)
-    opts, (w0, table_z, tol) = make_options(outlier_ratio=outlier_ratio, pose=pose, table=table,
-                                             **options)
-    Bb, width = next_pow2(batch), int(width)
-    coarse_w = width if max_points is None or width <= max_points else int(max_points)
-    p_iters = polish_iters if coarse_w < width else 0
-    f32 = np.float32
-
-    def cloud(n, w):  # a placeholder Cloud [n] of w slots (host arrays, as the rounds get)
-        return Cloud(np.zeros((n, w, 3), f32), np.ones((n, w), f32), np.zeros(n, f32),
-                     np.ones(n, bool), np.zeros(n, f32), np.zeros((n, 3), f32), np.ones(n, f32))
-
-    def carry(n):  # finished runs (host arrays, as the rounds keep them)
-        return Carry(np.zeros((n, 11), f32), np.ones(n, f32), np.zeros(n, f32),
-                     np.zeros(n, np.int32), np.zeros(n, np.int32), np.ones(n, bool),
-                     np.zeros(n, np.int32))
-
-    rng = np.random.default_rng(0)  # a placeholder cloud: points around a 5 cm box
-    pts = (rng.normal(size=(Bb, width, 3)) * 0.03 + [0, 0, 0.05]).astype(f32)
-    futs = [ahead.compile_ahead(_prepare_key(pts.shape, opts), functools.partial(
-        _prepare, jnp.asarray(pts), jnp.asarray(np.ones((Bb, width), bool)), table_z,
-        opts=opts))]
-    s = Bb
-    while s >= 1:
-        futs.append(ahead.compile_ahead(
-            _round_key(s, (coarse_w, 3), opts, round_iters),
-            functools.partial(_round, cloud(s, coarse_w), carry(s), round_iters, w0, tol,
-                              opts=opts)))
-        s //= 4
-    put = lambda t: jax.tree.map(jnp.asarray, t)  # the finish gets device arrays
-    futs.append(ahead.compile_ahead(
-        _polish_key(Bb, (width, 3), opts, p_iters),
-        functools.partial(_polish_finish, put(cloud(Bb, width)), put(carry(Bb)),
-                          jnp.zeros(Bb, bool), w0, tol, opts=opts, polish_iters=p_iters)))
-    return [f for f in futs if f is not None]
 
 
 # ----------------------------------------------------------------------------- public API

@@ -25,9 +25,8 @@ ENV_AHEAD = "VTCM_COMPILE_AHEAD"
 MIN_CPUS_AHEAD = 4  # below this the compiles would only compete with the work they should overlap
 
 _POOL: ThreadPoolExecutor | None = None
-_LOCK = threading.RLock()  # re-entered: compile_ahead makes the pool under it
+_LOCK = threading.Lock()
 _DONE: set = set()  # keys already run (or running) in this process
-_FUTURES: dict = {}  # key -> the future of its run
 
 
 def ahead_enabled() -> bool:
@@ -70,17 +69,7 @@ def compile_ahead(key: Hashable, fn: Callable[[], object]) -> Future | None:
         if key in _DONE:
             return None
         _DONE.add(key)
-        fut = _FUTURES[key] = _pool().submit(lambda: jax.block_until_ready(fn()))
-    return fut
-
-
-def wait_key(key: Hashable) -> None:
-    """:func:`wait_ahead` for the run of ``key``, wherever it was started (nothing if none
-    was): a program's real call waits here for a compile of it already under way, rather than
-    compiling it a second time beside it."""
-    with _LOCK:
-        fut = _FUTURES.get(key)
-    wait_ahead(fut)
+    return _pool().submit(lambda: jax.block_until_ready(fn()))
 
 
 def wait_ahead(fut: Future | None) -> None:
