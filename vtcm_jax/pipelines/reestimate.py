@@ -627,88 +627,53 @@ def _health(res, i: int) -> dict:
     return h
 
 
-_FITTER: list = []  # the thread that drives the shape fits, made on first use
-
-
-def _fitter() -> ThreadPoolExecutor:
-    if not _FITTER:
-        _FITTER.append(ThreadPoolExecutor(1, thread_name_prefix="vtcm-fit"))
-    return _FITTER[0]
-
-
-class _Group:
-    """One group of a chunk (same step count and image size), packed for its fit and filter.
-    ``whole``: a run of several chunks, where the fit and the packing of a smaller group (the
-    last chunk) are padded to the chunk size with copies of its first log, so that they reuse
-    the programs of the full chunks instead of compiling their own (at most a chunk of extra
-    work per group); otherwise only the group's real clouds are fitted."""
-
-    def __init__(self, items, prior, params, options, chunk, seed, whole=False):
-        self.n, self.prior, self.params, self.options, self.chunk = (
-            len(items), prior, params, options, chunk)
-        padded = items + [items[0]] * (chunk - len(items) if whole else 0)
-        self.inters = [it for _, _, it, _ in padded]
-        self.base_obs = [o for *_, o in padded]
-        ids = [rid for rid, _, _, _ in padded]
-        self.pts, self.mask = pad_clouds([it.cloud for it in self.inters])
-        self.keys = pad_leading(log_keys(seed, ids), chunk)
-        self.settings = dict(n_points=CLOUD_POINTS, seed=seed, pusher_radius=None, ids=ids)
-        self.obs = None
-
-    def fit(self):
-        """The EMS fits (the schema puts the table at z = 0 and every logged object rests on
-        it)."""
-        return fit_superquadrics(self.pts, self.mask, table=True)
-
-    def pack_observations(self):
-        self.obs = jax.tree.map(jnp.asarray, _log_observations(self.inters, self.base_obs))
-
-    def models(self, fits):
-        """``(priors, models, betas)`` given the fits."""
-        return _log_models(self.inters, fits, self.prior, **self.settings)
-
-    def run(self, pri, models):
-        """The compiled filter on the packed observations."""
-        options, chunk = self.options, self.chunk
-
-        def fn(pri, obs, models, keys, params):  # the compiled entry point, options fixed
-            return estimate_batch(pri, obs, models, params, keys=keys, options=options)
-
-        args = (pad_leading(jax.tree.map(jnp.asarray, pri), chunk),
-                pad_leading(self.obs, chunk), pad_leading(models, chunk), self.keys)
-        if jax.device_count() > 1:  # split the chunk over every device (and host)
-            return sharding.map_sharded(fn, args, (self.params,))
-        return fn(*args, self.params)
-
-    def filter_ahead(self):
-        """The filter compiled ahead (:mod:`vtcm_jax.util.ahead`) on placeholder fits, or None."""
-        if jax.device_count() > 1:
-            return None
-        key = ("estimate_batch", self.chunk, jax.tree.map(np.shape, self.obs), self.options)
-        return ahead.compile_ahead(key, lambda: self.run(
-            *self.models(_placeholder_fits(len(self.inters)))[:2]))
+_FITTER = ThreadPoolExecutor(1, thread_name_prefix="vtcm-fit")  # drives the shape fits
 
 
 def _run_group(items, prior, params, options, chunk, seed, doc, fail, warn, whole=False,
                clock=None):
-    """Fit, pack and filter one group of a chunk (:class:`_Group`) and record its results in
-    ``doc``. ``clock``: a :class:`_Clock` its stages are timed on."""
+    """Fit, pack and filter one group of a chunk and record its results in ``doc``.
+    ``whole``: a run of several chunks, where the fit and the packing of a smaller group (the
+    last chunk) are padded to the chunk size with copies of its first log, so that they reuse
+    the programs of the full chunks instead of compiling their own (at most a chunk of extra
+    work per group); otherwise only the group's real clouds are fitted. ``clock``: a
+    :class:`_Clock` its stages are timed on."""
     clock = _Clock(None) if clock is None else clock
     clock.start("pack")
     n = len(items)
-    group = _Group(items, prior, params, options, chunk, seed, whole)
+    pad = [items[0]] * (chunk - n if whole else 0)
+    inters = [it for _, _, it, _ in items + pad]
+    ids = [rid for rid, _, _, _ in items + pad]
+    pts, mask = pad_clouds([it.cloud for it in inters])
     # the fit (device rounds driven from a thread that mostly waits) runs while the host packs
-    # the observations and the filter compiles on placeholder shapes (util.ahead)
-    fitting = _fitter().submit(group.fit)
-    group.pack_observations()
-    warm = group.filter_ahead()
+    # the observations; the schema puts the table at z = 0 and every logged object rests on it
+    fitting = _FITTER.submit(fit_superquadrics, pts, mask, table=True)
+    obs = jax.tree.map(jnp.asarray, _log_observations(inters, [o for *_, o in items + pad]))
+    keys = pad_leading(log_keys(seed, ids), chunk)
+    settings = dict(n_points=CLOUD_POINTS, seed=seed, pusher_radius=None, ids=ids)
+
+    def fn(pri, obs, models, keys, params):  # the compiled entry point, options fixed
+        return estimate_batch(pri, obs, models, params, keys=keys, options=options)
+
+    def run(pri, models):
+        args = (pad_leading(jax.tree.map(jnp.asarray, pri), chunk), pad_leading(obs, chunk),
+                pad_leading(models, chunk), keys)
+        if jax.device_count() > 1:  # split the chunk over every device (and host)
+            return sharding.map_sharded(fn, args, (params,))
+        return fn(*args, params)
+
+    # the filter compiles while the shapes are fitted (util.ahead), on placeholder shapes
+    key = ("estimate_batch", chunk, jax.tree.map(np.shape, obs), options)
+    placeholder = lambda: run(*_log_models(inters, _placeholder_fits(len(inters)), prior,
+                                           **settings)[:2])
+    warm = ahead.compile_ahead(key, placeholder) if jax.device_count() == 1 else None
     clock.start("fit")
     fits = fitting.result()
     clock.start("pack")
-    pri, models, betas = group.models(fits)
+    pri, models, betas = _log_models(inters, fits, prior, **settings)
     ahead.wait_ahead(warm)
     clock.start("filter")
-    res = group.run(pri, models)
+    res = run(pri, models)
     res = jax.tree.map(np.asarray, res)
     clock.start("record")
     means = res.means[:n, :, 3]
