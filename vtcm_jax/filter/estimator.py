@@ -135,15 +135,11 @@ def unmasked_observations(it, *, offline: bool = False) -> F.Observations:
 
 
 @compile_cache.jit
-def _occlusion_masks(cams, pushers, radii, finger_lengths):
-    return jax.vmap(observation.occlusion_masks)(cams, pushers, radii, finger_lengths)
-
-
-@compile_cache.jit
 def _unoccluded(frame_valid, cams, pushers, radii, finger_lengths, more=None):
     """Per-pixel validity ``[B, T, H W]``: the frames' ``frame_valid [B, T]`` without the pixels
-    the pusher covers (:func:`_occlusion_masks`) or ``more [B, T, H W]`` marks (optional)."""
-    occluded = _occlusion_masks(cams, pushers, radii, finger_lengths)
+    the pusher covers (:func:`vtcm_jax.filter.observation.occlusion_masks`) or ``more [B, T,
+    H W]`` marks (optional)."""
+    occluded = jax.vmap(observation.occlusion_masks)(cams, pushers, radii, finger_lengths)
     occluded = occluded.reshape(*frame_valid.shape, -1)
     if more is not None:
         occluded = occluded | more
