@@ -80,9 +80,10 @@ def register(subparsers) -> None:
     p.add_argument("--force", action="store_true",
                    help="discard the results in --out if they were made with other settings")
     p.add_argument("--timings", action="store_true",
-                   help="print to stderr the seconds of each stage of this process (start-up "
-                        "before the first log is read, waiting for the readers, checks, EMS "
-                        "fit, packing, filter, records, waiting for the JSON writer)")
+                   help="print to stderr the seconds of each stage of this process (start-up, "
+                        "opening the results and the readers, waiting for the readers, checks, "
+                        "EMS fit, packing, waiting for the filter's compilation, filter, "
+                        "records, waiting for the JSON writer)")
     p.set_defaults(func=run)
 
 

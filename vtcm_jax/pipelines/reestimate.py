@@ -334,9 +334,11 @@ def reestimate(
     runs, and each chunk's results are written while the next one runs.
 
     ``timings``: if given, a dict into which the seconds this process spends on each stage are
-    summed (``wait_read``, ``check``, ``fit``, ``pack``, ``filter``, ``record``, ``wait_write``;
-    a stage's time elsewhere, such as reading ahead, is not in it).
+    summed (``open``, ``wait_read``, ``check``, ``fit``, ``pack``, ``wait_compile``, ``filter``,
+    ``record``, ``wait_write``; a stage's time elsewhere, such as reading ahead, is not in it).
     """
+    clock = _Clock(timings)
+    clock.start("open")  # the settings, ids and results file; the readers started
     params = F.default_params() if params is None else params
     warn = on_warning or (lambda msg: None)
     settings = run_settings(prior, seed=seed, options=options, params=params)
@@ -365,7 +367,6 @@ def reestimate(
     if on_start:
         on_start(len(items), len(items) - len(todo))
     chunks = [todo[c0 : c0 + chunk] for c0 in range(0, len(todo), chunk)]
-    clock = _Clock(timings)
     memo: dict = {}  # each record's JSON text, encoded once (records never change once in)
     with _Reader(read_workers, len(chunks), len(todo)) as reader, \
             ThreadPoolExecutor(1) as writer:
@@ -373,6 +374,7 @@ def reestimate(
         # wait for the filter), which read while the first is estimated
         first = reader.first(chunks[0]) if chunks else None
         pending = [reader.submit(c) for c in chunks[1:1 + _AHEAD]]
+        clock.stop()
         with clock("wait_read"):
             loaded = first.result() if chunks else []
         written = None
@@ -671,6 +673,7 @@ def _run_group(items, prior, params, options, chunk, seed, doc, fail, warn, whol
     fits = fitting.result()
     clock.start("pack")
     pri, models, betas = _log_models(inters, fits, prior, **settings)
+    clock.start("wait_compile")  # the filter compiling beside the fit (a first chunk)
     ahead.wait_ahead(warm)
     clock.start("filter")
     res = run(pri, models)
