@@ -183,6 +183,6 @@ def test_observations_from_logs_mask_each_log_and_do_not_recompile():
         jax.tree.map(lambda a, b, i=i: np.testing.assert_array_equal(np.asarray(a)[i],
                                                                      np.asarray(b)), got, single)
     assert covered > 20  # the pad is in view: the comparison is not of empty masks
-    n0 = E._unoccluded._cache_size()
+    n0 = E._occlusion_masks._cache_size()
     E.observations_from_logs(logs(7))
-    assert E._unoccluded._cache_size() == n0
+    assert E._occlusion_masks._cache_size() == n0

@@ -92,8 +92,7 @@ def observations_from_log(it, *, occlusion: bool = True, offline: bool = False) 
 def observations_from_logs(inters, *, occlusion: bool = True, more_occluded=None,
                            offline: bool = False, base=None) -> F.Observations:
     """:func:`observations_from_log` of logged pushes of one step count and image size, stacked
-    on axis 0; the occlusion masks of all of them come from one compiled call, and with
-    ``occlusion`` the per-pixel ``vision_valid`` is a device array (the rest are host arrays).
+    on axis 0; the occlusion masks of all of them come from one compiled call.
     ``more_occluded``: per log, ``None`` or further occluded pixels ``[T, H, W]`` (bool), e.g.
     the robot arm's (:func:`vtcm_jax.sim.robots.arm_masks`), joined to the pad's. ``base``: per
     log, its unmasked host observations if already made (``make_observations(..., host=True)``
@@ -102,28 +101,25 @@ def observations_from_logs(inters, *, occlusion: bool = True, more_occluded=None
         base = [unmasked_observations(it, offline=offline) for it in inters]
     obs = F.Observations(*(stack_rows(a) for a in zip(*base, strict=True)))
     B, T = obs.touch_valid.shape
-    more = None
+    occluded = None
+    if occlusion:
+        f32 = lambda xs: np.asarray(xs, np.float32)
+        occluded = np.asarray(_occlusion_masks(
+            stack_cameras([it.cameras["observation"] for it in inters]),
+            np.stack([f32(it.pusher)[1:] for it in inters]),
+            f32([it.pusher_radius for it in inters]), f32([it.finger_length for it in inters])))
+        occluded = occluded.reshape(B, T, -1)
     if more_occluded is not None and any(m is not None for m in more_occluded):
-        more = np.zeros(obs.vision.shape, bool)
+        occluded = (np.zeros(obs.vision.shape, bool) if occluded is None else occluded.copy())
         for b, m in enumerate(more_occluded):
             if m is not None:
                 m = np.asarray(m, bool)
                 if m.size != T * obs.vision.shape[2]:
                     raise InputError(f"more_occluded[{b}]: expected {T} frames of "
                                      f"{obs.vision.shape[2]} pixels, got shape {m.shape}")
-                more[b] = m.reshape(T, -1)
-    if occlusion:
-        # made and applied on the device: the per-pixel validity [B, T, H W] never crosses to
-        # the host and back (52 MB for a chunk of 256 logs), nor waits for the device's queue
-        f32 = lambda xs: np.asarray(xs, np.float32)
-        valid = _unoccluded(obs.vision_valid,
-                            stack_cameras([it.cameras["observation"] for it in inters]),
-                            np.stack([f32(it.pusher)[1:] for it in inters]),
-                            f32([it.pusher_radius for it in inters]),
-                            f32([it.finger_length for it in inters]), more)
-        obs = obs._replace(vision_valid=valid)
-    elif more is not None:  # the masked pixels leave the likelihood (per pixel validity)
-        obs = obs._replace(vision_valid=obs.vision_valid[:, :, None] & ~more)
+                occluded[b] |= m.reshape(T, -1)
+    if occluded is not None:  # the masked pixels leave the likelihood (per pixel validity)
+        obs = obs._replace(vision_valid=obs.vision_valid[:, :, None] & ~occluded)
     return obs
 
 
@@ -135,15 +131,8 @@ def unmasked_observations(it, *, offline: bool = False) -> F.Observations:
 
 
 @compile_cache.jit
-def _unoccluded(frame_valid, cams, pushers, radii, finger_lengths, more=None):
-    """Per-pixel validity ``[B, T, H W]``: the frames' ``frame_valid [B, T]`` without the pixels
-    the pusher covers (:func:`vtcm_jax.filter.observation.occlusion_masks`) or ``more [B, T,
-    H W]`` marks (optional)."""
-    occluded = jax.vmap(observation.occlusion_masks)(cams, pushers, radii, finger_lengths)
-    occluded = occluded.reshape(*frame_valid.shape, -1)
-    if more is not None:
-        occluded = occluded | more
-    return frame_valid[:, :, None] & ~occluded
+def _occlusion_masks(cams, pushers, radii, finger_lengths):
+    return jax.vmap(observation.occlusion_masks)(cams, pushers, radii, finger_lengths)
 
 
 @compile_cache.jit
