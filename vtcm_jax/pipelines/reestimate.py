@@ -643,14 +643,14 @@ def _run_group(items, prior, params, options, chunk, seed, doc, fail, warn, whol
     clock = _Clock(None) if clock is None else clock
     clock.start("pack")
     n = len(items)
-    pad = [items[0]] * (chunk - n if whole else 0)
-    inters = [it for _, _, it, _ in items + pad]
-    ids = [rid for rid, _, _, _ in items + pad]
+    padded = items + [items[0]] * (chunk - n if whole else 0)
+    inters = [it for _, _, it, _ in padded]
+    ids = [rid for rid, _, _, _ in padded]
     pts, mask = pad_clouds([it.cloud for it in inters])
     # the fit (device rounds driven from a thread that mostly waits) runs while the host packs
     # the observations; the schema puts the table at z = 0 and every logged object rests on it
     fitting = _FITTER.submit(fit_superquadrics, pts, mask, table=True)
-    obs = jax.tree.map(jnp.asarray, _log_observations(inters, [o for *_, o in items + pad]))
+    obs = jax.tree.map(jnp.asarray, _log_observations(inters, [o for *_, o in padded]))
     keys = pad_leading(log_keys(seed, ids), chunk)
     settings = dict(n_points=CLOUD_POINTS, seed=seed, pusher_radius=None, ids=ids)
 
