@@ -16,7 +16,7 @@ from vtcm_jax.util import ahead
 def fresh(monkeypatch):
     """Compiling ahead on, with this process's record of placeholder runs emptied."""
     monkeypatch.setenv(ahead.ENV_AHEAD, "1")
-    monkeypatch.setattr(ahead, "_DONE", set())
+    monkeypatch.setattr(ahead, "_DONE", {})
     return ahead._DONE
 
 
@@ -37,9 +37,10 @@ def test_once_per_key_and_failures_ignored(fresh):
 
     calls = []
     f = ahead.compile_ahead("a", lambda: calls.append(1) or jnp.zeros(3))
-    assert ahead.compile_ahead("a", lambda: calls.append(2)) is None  # the key ran already
+    assert ahead.compile_ahead("a", lambda: calls.append(2)) is f  # queued: the same run
     ahead.wait_ahead(f)
     assert calls == [1] and not ahead.ahead_wanted("a") and ahead.ahead_wanted("b")
+    assert f.result() is None  # the placeholder's outputs are not kept
     bad = ahead.compile_ahead("b", lambda: 1 / 0)
     ahead.wait_ahead(bad)  # a failed placeholder run is the real call's business, not an error here
     ahead.wait_ahead(None)
@@ -49,11 +50,19 @@ def test_reestimation_is_unchanged_by_compiling_ahead(tmp_path, monkeypatch, fre
     paths = write_logs(tmp_path, 6)
     run = lambda: reestimate.reestimate(paths, prior=Prior("flat"), chunk=4, seed=3,
                                         read_workers=0)
+    queued = []  # what was queued when the first chunk's group started
+    group = reestimate._run_group
+    monkeypatch.setattr(reestimate, "_run_group",
+                        lambda *a, **k: queued.append(set(fresh)) or group(*a, **k))
     with_ahead = run()
-    # the EMS rounds below the batch bucket, the finish and the filter were warmed once each
-    kinds = sorted({k[0] for k in fresh})
-    assert kinds == ["em_round", "estimate_batch", "polish_finish"], fresh
-    assert ahead.compile_ahead(next(iter(fresh)), lambda: 1) is None
+    # the EMS rounds below the batch bucket, the finish and the filter were warmed once each,
+    # the filter from the first log before the first chunk was read
+    kinds = sorted(k[0] for k in fresh)
+    assert kinds[-2:] == ["estimate_batch", "polish_finish"], fresh
+    assert set(kinds) == {"em_round", "estimate_batch", "polish_finish"}, fresh
+    assert [k[0] for k in queued[0]] == ["estimate_batch"]
+    key = next(iter(fresh))
+    assert ahead.compile_ahead(key, lambda: 1) is fresh[key]
     monkeypatch.setenv(ahead.ENV_AHEAD, "0")
     without = run()
     for rid, rec in without["results"].items():

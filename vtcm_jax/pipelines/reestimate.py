@@ -338,7 +338,7 @@ def reestimate(
     ``record``, ``wait_write``; a stage's time elsewhere, such as reading ahead, is not in it).
     """
     clock = _Clock(timings)
-    clock.start("open")  # the settings, ids and results file; the readers started
+    clock.start("open")  # the settings, ids and results file; the readers and the filter started
     params = F.default_params() if params is None else params
     warn = on_warning or (lambda msg: None)
     settings = run_settings(prior, seed=seed, options=options, params=params)
@@ -374,6 +374,9 @@ def reestimate(
         # wait for the filter), which read while the first is estimated
         first = reader.first(chunks[0]) if chunks else None
         pending = [reader.submit(c) for c in chunks[1:1 + _AHEAD]]
+        if chunks:  # the group of the first log: padded to the chunk in a run of several
+            _filter_ahead(chunks[0][0], chunk if len(chunks) > 1 else len(chunks[0]), prior,
+                          params, options, chunk, seed)
         clock.stop()
         with clock("wait_read"):
             loaded = first.result() if chunks else []
@@ -632,6 +635,66 @@ def _health(res, i: int) -> dict:
 _FITTER = ThreadPoolExecutor(1, thread_name_prefix="vtcm-fit")  # drives the shape fits
 
 
+def _filter_runner(obs, keys, params, options, chunk):
+    """``run(priors, models)``: the filter on a group's observations ``obs`` and PRNG
+    ``keys``, each padded to ``chunk`` rows (one compiled program per chunk size), split over
+    the devices when there are several."""
+    keys = pad_leading(keys, chunk)
+
+    def fn(pri, obs, models, keys, params):  # the compiled entry point, options fixed
+        return estimate_batch(pri, obs, models, params, keys=keys, options=options)
+
+    def run(pri, models):
+        args = (pad_leading(jax.tree.map(jnp.asarray, pri), chunk), pad_leading(obs, chunk),
+                pad_leading(models, chunk), keys)
+        if jax.device_count() > 1:  # split the chunk over every device (and host)
+            return sharding.map_sharded(fn, args, (params,))
+        return fn(*args, params)
+
+    return run
+
+
+def _filter_key(obs_shapes, chunk: int, options) -> tuple:
+    """:mod:`vtcm_jax.util.ahead`'s key of a group's filter program (its observations'
+    shapes)."""
+    return ("estimate_batch", chunk, obs_shapes, options)
+
+
+def _compile_filter_ahead(run, inters, obs, ids, prior, options, chunk, seed):
+    """The filter of a group (``run``: :func:`_filter_runner`) compiled in the background
+    (:mod:`vtcm_jax.util.ahead`) on placeholder fits of its logs ``inters``: the future to wait
+    for before the real call (the one already queued for these shapes, if any), or None."""
+    if jax.device_count() > 1:
+        return None
+    key = _filter_key(jax.tree.map(np.shape, obs), chunk, options)
+    return ahead.compile_ahead(key, lambda: run(*_log_models(
+        inters, _placeholder_fits(len(inters)), prior, n_points=CLOUD_POINTS, seed=seed,
+        pusher_radius=None, ids=ids)[:2]))
+
+
+def _filter_ahead(item, rows, prior, params, options, chunk, seed) -> None:
+    """Start compiling the first chunk's filter from its first log ``item`` ``(id, path)``
+    alone, read here, copied to the group's ``rows``, while the reader processes start: a
+    cold process then compiles it seconds earlier, beside the reading. Does nothing where
+    compiling ahead is off; a log that fails here is left to the chunk's own checks."""
+    if not ahead.ahead_enabled() or jax.device_count() > 1:
+        return
+    rid, path = item
+    it, base, _, err = _read_checked(path)
+    if err is not None:
+        return
+    try:
+        shapes = jax.tree.map(lambda a: (rows, *np.shape(a)[1:]), _log_observations([it], [base]))
+        if not ahead.ahead_wanted(_filter_key(shapes, chunk, options)):
+            return  # compiled or queued already (a warm call)
+        inters, ids = [it] * rows, [rid] * rows
+        obs = jax.tree.map(jnp.asarray, _log_observations(inters, [base] * rows))
+        run = _filter_runner(obs, log_keys(seed, ids), params, options, chunk)
+        _compile_filter_ahead(run, inters, obs, ids, prior, options, chunk, seed)
+    except Exception:  # noqa: BLE001 - the real chunk reads, checks and reports this log
+        return
+
+
 def _run_group(items, prior, params, options, chunk, seed, doc, fail, warn, whole=False,
                clock=None):
     """Fit, pack and filter one group of a chunk and record its results in ``doc``.
@@ -651,28 +714,15 @@ def _run_group(items, prior, params, options, chunk, seed, doc, fail, warn, whol
     # the observations; the schema puts the table at z = 0 and every logged object rests on it
     fitting = _FITTER.submit(fit_superquadrics, pts, mask, table=True)
     obs = jax.tree.map(jnp.asarray, _log_observations(inters, [o for *_, o in padded]))
-    keys = pad_leading(log_keys(seed, ids), chunk)
-    settings = dict(n_points=CLOUD_POINTS, seed=seed, pusher_radius=None, ids=ids)
-
-    def fn(pri, obs, models, keys, params):  # the compiled entry point, options fixed
-        return estimate_batch(pri, obs, models, params, keys=keys, options=options)
-
-    def run(pri, models):
-        args = (pad_leading(jax.tree.map(jnp.asarray, pri), chunk), pad_leading(obs, chunk),
-                pad_leading(models, chunk), keys)
-        if jax.device_count() > 1:  # split the chunk over every device (and host)
-            return sharding.map_sharded(fn, args, (params,))
-        return fn(*args, params)
-
-    # the filter compiles while the shapes are fitted (util.ahead), on placeholder shapes
-    key = ("estimate_batch", chunk, jax.tree.map(np.shape, obs), options)
-    placeholder = lambda: run(*_log_models(inters, _placeholder_fits(len(inters)), prior,
-                                           **settings)[:2])
-    warm = ahead.compile_ahead(key, placeholder) if jax.device_count() == 1 else None
+    run = _filter_runner(obs, log_keys(seed, ids), params, options, chunk)
+    # the filter compiles while the shapes are fitted (util.ahead), unless it started already
+    # (_filter_ahead: from the first log, while the readers started)
+    warm = _compile_filter_ahead(run, inters, obs, ids, prior, options, chunk, seed)
     clock.start("fit")
     fits = fitting.result()
     clock.start("pack")
-    pri, models, betas = _log_models(inters, fits, prior, **settings)
+    pri, models, betas = _log_models(inters, fits, prior, n_points=CLOUD_POINTS, seed=seed,
+                                     pusher_radius=None, ids=ids)
     clock.start("wait_compile")  # the filter compiling beside the fit (a first chunk)
     ahead.wait_ahead(warm)
     clock.start("filter")

@@ -26,7 +26,7 @@ MIN_CPUS_AHEAD = 4  # below this the compiles would only compete with the work t
 
 _POOL: ThreadPoolExecutor | None = None
 _LOCK = threading.Lock()
-_DONE: set = set()  # keys already run (or running) in this process
+_DONE: dict = {}  # key -> the Future of its run (queued, running or done) in this process
 
 
 def ahead_enabled() -> bool:
@@ -61,15 +61,20 @@ def ahead_wanted(key: Hashable) -> bool:
 
 def compile_ahead(key: Hashable, fn: Callable[[], object]) -> Future | None:
     """Run ``fn()`` (which calls a jitted program on placeholder inputs) in a background thread
-    and wait there for its arrays, unless ``key`` was run before in this process or compiling
-    ahead is off (then None)."""
+    and wait there for its arrays (then dropped; the future's result is None). A ``key`` queued
+    before in this process is not run again: its first run's future is returned, so a later
+    caller waits for the same compile. None when compiling ahead is off."""
     if not ahead_enabled():
         return None
+    pool = _pool()  # (takes the lock itself)
     with _LOCK:
-        if key in _DONE:
-            return None
-        _DONE.add(key)
-    return _pool().submit(lambda: jax.block_until_ready(fn()))
+        if key not in _DONE:
+            _DONE[key] = pool.submit(_run, fn)
+        return _DONE[key]
+
+
+def _run(fn: Callable[[], object]) -> None:
+    jax.block_until_ready(fn())  # its outputs are dropped: only the compile is wanted
 
 
 def wait_ahead(fut: Future | None) -> None:
