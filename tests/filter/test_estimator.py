@@ -183,6 +183,16 @@ def test_observations_from_logs_mask_each_log_and_do_not_recompile():
         jax.tree.map(lambda a, b, i=i: np.testing.assert_array_equal(np.asarray(a)[i],
                                                                      np.asarray(b)), got, single)
     assert covered > 20  # the pad is in view: the comparison is not of empty masks
-    n0 = E._occlusion_masks._cache_size()
-    E.observations_from_logs(logs(7))
-    assert E._occlusion_masks._cache_size() == n0
+    # made on the device (an accelerator's default) or on the host (a CPU's): the same masks,
+    # joined to further occluded pixels in the same way
+    more = [np.random.default_rng(i).random(it.images.shape) < 0.1 for i, it in enumerate(inters)]
+    for kw in ({}, {"more_occluded": more}):
+        host, dev = (E.observations_from_logs(inters, on_device=d, **kw) for d in (False, True))
+        assert isinstance(dev.vision_valid, jax.Array)
+        jax.tree.map(lambda a, b: np.testing.assert_array_equal(np.asarray(a), np.asarray(b)),
+                     host, dev)
+    assert not np.array_equal(np.asarray(host.vision_valid), np.asarray(got.vision_valid))
+    n0 = E._occlusion_masks._cache_size(), E._unoccluded._cache_size()
+    for d in (False, True):
+        E.observations_from_logs(logs(7), on_device=d, more_occluded=more)
+    assert (E._occlusion_masks._cache_size(), E._unoccluded._cache_size()) == n0

@@ -90,36 +90,46 @@ def observations_from_log(it, *, occlusion: bool = True, offline: bool = False) 
 
 
 def observations_from_logs(inters, *, occlusion: bool = True, more_occluded=None,
-                           offline: bool = False, base=None) -> F.Observations:
+                           offline: bool = False, base=None,
+                           on_device: bool | None = None) -> F.Observations:
     """:func:`observations_from_log` of logged pushes of one step count and image size, stacked
     on axis 0; the occlusion masks of all of them come from one compiled call.
     ``more_occluded``: per log, ``None`` or further occluded pixels ``[T, H, W]`` (bool), e.g.
     the robot arm's (:func:`vtcm_jax.sim.robots.arm_masks`), joined to the pad's. ``base``: per
     log, its unmasked host observations if already made (``make_observations(..., host=True)``
-    with the same tare; the logs' ``images`` are then not read)."""
+    with the same tare; the logs' ``images`` are then not read). ``on_device``: the masks are
+    made and applied on the device, so that the per-pixel ``vision_valid`` is a device array
+    (the rest are host arrays); None: on an accelerator, not on the CPU (benchmarks/README.md,
+    re-estimation: faster on an H100, slower on a 2-core CPU)."""
     if base is None:
         base = [unmasked_observations(it, offline=offline) for it in inters]
     obs = F.Observations(*(stack_rows(a) for a in zip(*base, strict=True)))
     B, T = obs.touch_valid.shape
-    occluded = None
-    if occlusion:
-        f32 = lambda xs: np.asarray(xs, np.float32)
-        occluded = np.asarray(_occlusion_masks(
-            stack_cameras([it.cameras["observation"] for it in inters]),
-            np.stack([f32(it.pusher)[1:] for it in inters]),
-            f32([it.pusher_radius for it in inters]), f32([it.finger_length for it in inters])))
-        occluded = occluded.reshape(B, T, -1)
+    more = None
     if more_occluded is not None and any(m is not None for m in more_occluded):
-        occluded = (np.zeros(obs.vision.shape, bool) if occluded is None else occluded.copy())
+        more = np.zeros(obs.vision.shape, bool)
         for b, m in enumerate(more_occluded):
             if m is not None:
                 m = np.asarray(m, bool)
                 if m.size != T * obs.vision.shape[2]:
                     raise InputError(f"more_occluded[{b}]: expected {T} frames of "
                                      f"{obs.vision.shape[2]} pixels, got shape {m.shape}")
-                occluded[b] |= m.reshape(T, -1)
-    if occluded is not None:  # the masked pixels leave the likelihood (per pixel validity)
-        obs = obs._replace(vision_valid=obs.vision_valid[:, :, None] & ~occluded)
+                more[b] = m.reshape(T, -1)
+    if occlusion:
+        f32 = lambda xs: np.asarray(xs, np.float32)
+        pads = (stack_cameras([it.cameras["observation"] for it in inters]),
+                np.stack([f32(it.pusher)[1:] for it in inters]),
+                f32([it.pusher_radius for it in inters]),
+                f32([it.finger_length for it in inters]))
+        if jax.default_backend() != "cpu" if on_device is None else on_device:
+            # the validity [B, T, H W] (52 MB for a chunk of 256 logs) never crosses to the
+            # host and back, and this thread does not wait behind the device's queue
+            obs, more = obs._replace(vision_valid=_unoccluded(obs.vision_valid, *pads, more)), None
+        else:
+            occluded = np.asarray(_occlusion_masks(*pads)).reshape(B, T, -1)
+            more = occluded if more is None else occluded | more
+    if more is not None:  # the masked pixels leave the likelihood (per pixel validity)
+        obs = obs._replace(vision_valid=obs.vision_valid[:, :, None] & ~more)
     return obs
 
 
@@ -133,6 +143,18 @@ def unmasked_observations(it, *, offline: bool = False) -> F.Observations:
 @compile_cache.jit
 def _occlusion_masks(cams, pushers, radii, finger_lengths):
     return jax.vmap(observation.occlusion_masks)(cams, pushers, radii, finger_lengths)
+
+
+@compile_cache.jit
+def _unoccluded(frame_valid, cams, pushers, radii, finger_lengths, more=None):
+    """Per-pixel validity ``[B, T, H W]``: the frames' ``frame_valid [B, T]`` without the pixels
+    the pusher covers (:func:`vtcm_jax.filter.observation.occlusion_masks`) or ``more [B, T,
+    H W]`` marks (optional)."""
+    occluded = _occlusion_masks(cams, pushers, radii, finger_lengths)
+    occluded = occluded.reshape(*frame_valid.shape, -1)
+    if more is not None:
+        occluded = occluded | more
+    return frame_valid[:, :, None] & ~occluded
 
 
 @compile_cache.jit
