@@ -17,6 +17,7 @@ def fresh(monkeypatch):
     """Compiling ahead on, with this process's record of placeholder runs emptied."""
     monkeypatch.setenv(ahead.ENV_AHEAD, "1")
     monkeypatch.setattr(ahead, "_DONE", {})
+    monkeypatch.setattr(reestimate, "_EARLY", set())
     return ahead._DONE
 
 

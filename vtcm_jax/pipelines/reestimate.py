@@ -672,13 +672,19 @@ def _compile_filter_ahead(run, inters, obs, ids, prior, options, chunk, seed):
         pusher_radius=None, ids=ids)[:2]))
 
 
+_EARLY: set = set()  # (chunk, options) of the calls whose filter _filter_ahead started
+
+
 def _filter_ahead(item, rows, prior, params, options, chunk, seed) -> None:
     """Start compiling the first chunk's filter from its first log ``item`` ``(id, path)``
     alone, read here, copied to the group's ``rows``, while the reader processes start: a
     cold process then compiles it seconds earlier, beside the reading. Does nothing where
-    compiling ahead is off; a log that fails here is left to the chunk's own checks."""
-    if not ahead.ahead_enabled() or jax.device_count() > 1:
+    compiling ahead is off, and after the first call at this chunk size in this process (a
+    warm call does not read the log twice); a log that fails here is left to the chunk's own
+    checks."""
+    if not ahead.ahead_enabled() or jax.device_count() > 1 or (chunk, options) in _EARLY:
         return
+    _EARLY.add((chunk, options))
     rid, path = item
     it, base, _, err = _read_checked(path)
     if err is not None:
