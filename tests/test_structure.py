@@ -17,7 +17,7 @@ JIT_ALLOWED = {
     "cmgp/api.py": 4,  # add, refit, predict, log_marginal_likelihood
     "dynamics/affordance.py": 1,  # score_pushes
     "dynamics/push.py": 1,  # push_rollout
-    "filter/estimator.py": 4,  # estimate_batch, models_from_logs' packing, occlusion masks (host, device)
+    "filter/estimator.py": 4,  # estimate_batch, models_from_logs' packing, occlusion (2 paths)
     "filter/learn.py": 2,  # loss_fn, loss_and_grad
     "pipelines/demo.py": 2,  # run_loop, run_orders
     "pipelines/sequential.py": 1,  # the loop's learn step, object by object
