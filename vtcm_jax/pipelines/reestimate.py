@@ -654,19 +654,13 @@ def _filter_runner(obs, keys, params, options, chunk):
     return run
 
 
-def _filter_key(obs_shapes, chunk: int, options) -> tuple:
-    """:mod:`vtcm_jax.util.ahead`'s key of a group's filter program (its observations'
-    shapes)."""
-    return ("estimate_batch", chunk, obs_shapes, options)
-
-
 def _compile_filter_ahead(run, inters, obs, ids, prior, options, chunk, seed):
     """The filter of a group (``run``: :func:`_filter_runner`) compiled in the background
     (:mod:`vtcm_jax.util.ahead`) on placeholder fits of its logs ``inters``: the future to wait
     for before the real call (the one already queued for these shapes, if any), or None."""
     if jax.device_count() > 1:
         return None
-    key = _filter_key(jax.tree.map(np.shape, obs), chunk, options)
+    key = ("estimate_batch", chunk, jax.tree.map(np.shape, obs), options)
     return ahead.compile_ahead(key, lambda: run(*_log_models(
         inters, _placeholder_fits(len(inters)), prior, n_points=CLOUD_POINTS, seed=seed,
         pusher_radius=None, ids=ids)[:2]))
@@ -690,9 +684,6 @@ def _filter_ahead(item, rows, prior, params, options, chunk, seed) -> None:
     if err is not None:
         return
     try:
-        shapes = jax.tree.map(lambda a: (rows, *np.shape(a)[1:]), _log_observations([it], [base]))
-        if not ahead.ahead_wanted(_filter_key(shapes, chunk, options)):
-            return  # compiled or queued already (a warm call)
         inters, ids = [it] * rows, [rid] * rows
         obs = jax.tree.map(jnp.asarray, _log_observations(inters, [base] * rows))
         run = _filter_runner(obs, log_keys(seed, ids), params, options, chunk)
