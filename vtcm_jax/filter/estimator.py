@@ -121,7 +121,9 @@ def observations_from_logs(inters, *, occlusion: bool = True, more_occluded=None
                 np.stack([f32(it.pusher)[1:] for it in inters]),
                 f32([it.pusher_radius for it in inters]),
                 f32([it.finger_length for it in inters]))
-        if jax.default_backend() != "cpu" if on_device is None else on_device:
+        if on_device is None:
+            on_device = jax.default_backend() != "cpu"
+        if on_device:
             # the validity [B, T, H W] (52 MB for a chunk of 256 logs) never crosses to the
             # host and back, and this thread does not wait behind the device's queue
             obs, more = obs._replace(vision_valid=_unoccluded(obs.vision_valid, *pads, more)), None
