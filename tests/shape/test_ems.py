@@ -101,6 +101,24 @@ def test_no_recompile_for_new_values_of_a_batch(dataset):
     assert fit._cache_size() == n
 
 
+def test_uncompacted_rounds_run_in_the_batch_bucket_and_fit_alike(dataset, monkeypatch):
+    """``compact=False`` (an accelerator's default) runs every round on the batch bucket's
+    lanes and fits what the compacted rounds fit."""
+    _, clouds = dataset
+    pts = clouds[4:8]
+    compacted = jax.tree.map(np.asarray, shape.fit_superquadrics(pts, compact=True))
+    lanes, run = [], shape.fit._round
+    monkeypatch.setattr(shape.fit, "_round",
+                        lambda data, c, *a, **k: lanes.append(len(c.done)) or run(data, c, *a, **k))
+    whole = jax.tree.map(np.asarray, shape.fit_superquadrics(pts, compact=False))
+    assert len(lanes) >= 2 and set(lanes) == {4}
+    np.testing.assert_allclose(whole.beta, compacted.beta, rtol=2e-3, atol=1e-5)
+    np.testing.assert_allclose(whole.translation, compacted.translation, atol=2e-5)
+    assert np.max(np.abs(whole.iterations - compacted.iterations)) <= 1
+    with pytest.raises(InputError, match="compact"):
+        shape.fit_superquadrics(pts, compact="sometimes")
+
+
 def test_rounds_equal_one_program(dataset, batched):
     """The host's rounds (compaction between rounds, second start only where the first is
     poor, polish) compute what the one-program fitter does, every cloud running as long as the

@@ -14,7 +14,8 @@ round, a similarity switch's candidates are optimised only in an iteration where
 valid one. Compiled programs: prepare and polish+finish per (batch bucket, cloud capacity), a round
 per (round bucket, subsample capacity); capacities are powers of two from 64
 (:func:`vtcm_jax.util.padding.capacity`),
-batch buckets powers of two, round buckets the batch bucket over powers of 4.
+batch buckets powers of two, round buckets the batch bucket over powers of 4 (on a CPU; on an
+accelerator every round runs in the batch bucket, ``compact``).
 :func:`batched_fitter` is the same fit as one jittable program (every cloud runs as long as the
 slowest), for use inside other jitted code.
 """
@@ -73,12 +74,13 @@ def _round_bucket(n: int, top: int) -> int:
     return max(s, n)
 
 
-def _run_round(data, state, active, n_iters, w0, tol, opts, top, warm=None):
-    """One round of the ``active`` jobs (packed into the smallest round bucket, the padding lanes
-    done); returns (their new states, log-likelihoods, statistics), unpadded, on the host.
-    ``warm``: bucket -> the :func:`_warm_rounds` run of its program, waited for here."""
+def _run_round(data, state, active, n_iters, w0, tol, opts, top, warm=None, compact=True):
+    """One round of the ``active`` jobs (packed into the smallest round bucket, or into ``top``
+    unless ``compact``; the padding lanes done); returns (their new states, log-likelihoods,
+    statistics), unpadded, on the host. ``warm``: bucket -> the :func:`_warm_rounds` run of its
+    program, waited for here."""
     n = active.size
-    size = _round_bucket(n, top)
+    size = _round_bucket(n, top) if compact else top
     ahead.wait_ahead((warm or {}).pop(size, None))
     lanes = np.concatenate([active, np.full(size - n, active[0])])
     c = _take(state, lanes)
@@ -103,14 +105,15 @@ def _warm_rounds(data, state, n_iters, w0, tol, opts, top) -> dict:
 
 
 def _fit_rounds(points, mask, w0, table_z, tol, opts: Options, *, round_iters: int,
-                max_points, polish_iters: int):
+                max_points, polish_iters: int, compact: bool = True):
     """The fit driven from the host in rounds of ``round_iters`` EM iterations.
 
     Every coarse run (cloud, start) is a job; a round runs the unfinished jobs, packed into the
     smallest round bucket that holds them, so that a finished cloud stops costing and the batch
     does not wait for its slowest cloud. A finished start whose fit is poor queues the cloud's
     next start into the following round. When every job is done, each cloud's best run is
-    polished on its whole cloud and finished, in one call. Returns (fit [B], coarse
+    polished on its whole cloud and finished, in one call. ``compact=False`` runs every round
+    in the batch bucket (one round program). Returns (fit [B], coarse
     log-likelihood [B, S], statistics [B, S, N_STATS], ran [B, S]).
     """
     B, nS = points.shape[0], len(opts.starts)
@@ -133,7 +136,7 @@ def _fit_rounds(points, mask, w0, table_z, tol, opts: Options, *, round_iters: i
     stats = np.zeros((Bb * nS, N_STATS), np.float32)
     ran = np.zeros(Bb * nS, bool)
     shape2 = lambda a: a.reshape((Bb, nS) + a.shape[1:])
-    warm = _warm_rounds(coarse, jobs, round_iters, w0, tol, opts, Bb)
+    warm = _warm_rounds(coarse, jobs, round_iters, w0, tol, opts, Bb) if compact else {}
     p_iters = polish_iters if polish.any() else 0
     key, warm_polish = ("polish_finish", Bb, full.xs.shape[1:], opts, p_iters), None
     if ahead.ahead_wanted(key):  # the finish too, on the starts as they are now
@@ -144,7 +147,8 @@ def _fit_rounds(points, mask, w0, table_z, tol, opts: Options, *, round_iters: i
     active = np.arange(B) * nS
     ran[active] = True
     while active.size:  # rounds (a handful), not clouds
-        c, ll_r, st_r = _run_round(coarse, jobs, active, round_iters, w0, tol, opts, Bb, warm)
+        c, ll_r, st_r = _run_round(coarse, jobs, active, round_iters, w0, tol, opts, Bb, warm,
+                                   compact)
         _put(jobs, active, c)
         ll[active], stats[active] = ll_r, st_r
         fin = active[c.done]
@@ -208,6 +212,7 @@ def batched_fitter(*, outlier_ratio: float = 0.1, pose: str = "yaw", table: bool
     options = dict(options)
     polish_iters = int(options.pop("polish_iters", POLISH_ITERS))
     options.pop("round_iters", None)
+    options.pop("compact", None)
     opts, (w0, table_z, tol) = make_options(outlier_ratio=outlier_ratio, pose=pose, table=table,
                                              **options)
     mp = None if max_points is None else int(max_points)
@@ -244,12 +249,21 @@ def fit_superquadrics(points, mask=None, *, outlier_ratio: float = 0.1, pose: st
         rescaled frame), ``param_tol`` (1e-4) (A6); ``starts``, initial ``(eps1, eps2)`` pairs
         (default ``((1, 1), (0.2, 0.2))``, best mixture likelihood wins); ``second_start``
         (``"poor"``, default: a start runs only where the previous one's fit is poor, or
-        ``"always"``); ``round_iters`` (EM iterations per round, default :data:`ROUND_ITERS`).
+        ``"always"``); ``round_iters`` (EM iterations per round, default :data:`ROUND_ITERS`);
+        ``compact`` (pack each round into the smallest round bucket: default ``"auto"``, only on a
+        CPU, where a round costs in proportion to its lanes; on an accelerator it costs about the
+        same at any bucket, and each further bucket is one more round program to trace and
+        compile, about 2.5 s each on an H100).
     Returns a :class:`SuperquadricFit` whose leaves have a leading ``[B]`` axis.
     """
     options = dict(options)
     round_iters = max(int(options.pop("round_iters", ROUND_ITERS)), 1)
     polish_iters = max(int(options.pop("polish_iters", POLISH_ITERS)), 0)
+    compact = options.pop("compact", "auto")
+    if compact not in (True, False, "auto"):
+        raise InputError(f"compact: expected True, False or 'auto', got {compact!r}")
+    if compact == "auto":
+        compact = jax.default_backend() == "cpu"
     opts, (w0, table_z, tol) = make_options(outlier_ratio=outlier_ratio, pose=pose, table=table,
                                              **options)
     pts, msk = _checked_batch(points, mask)
@@ -258,7 +272,7 @@ def fit_superquadrics(points, mask=None, *, outlier_ratio: float = 0.1, pose: st
     pts, msk = _pack(pts, msk)
     return _fit_rounds(pts, msk, w0, table_z, tol, opts, round_iters=round_iters,
                        max_points=None if max_points is None else int(max_points),
-                       polish_iters=polish_iters)[0]
+                       polish_iters=polish_iters, compact=compact)[0]
 
 
 def _checked_batch(points, mask):
