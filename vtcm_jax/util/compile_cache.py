@@ -152,7 +152,7 @@ class _Stored:
         try:
             with open(path, "rb") as f:
                 blob, out_tree = pickle.load(f)
-            return jax.jit(jax.export.deserialize(blob).call), out_tree
+            return self._jit_call(jax.export.deserialize(blob)), out_tree
         except Exception:  # absent, partial or from another version: export it again
             pass
 
@@ -161,6 +161,8 @@ class _Stored:
             out = self.fn(*args, **kwargs, **static)
             flat.out_tree = jax.tree.structure(out)
             return jax.tree.leaves(out)
+
+        flat.__name__ = flat.__qualname__ = self.fn.__name__  # names the program in logs
 
         specs = [jax.ShapeDtypeStruct(a.shape, a.dtype, weak_type=a.weak_type) for a in avals]
         exp = jax.export.export(jax.jit(flat))(*specs)
@@ -174,7 +176,17 @@ class _Stored:
             atomic_write(path, write)
         except OSError:  # an unwritable cache only costs the next process a trace
             pass
-        return jax.jit(exp.call), flat.out_tree
+        return self._jit_call(exp), flat.out_tree
+
+    def _jit_call(self, exp):
+        """``jax.jit(exp.call)`` named for ``fn`` (compile logs and profiles show which)."""
+        import jax
+
+        def call(*leaves):
+            return exp.call(*leaves)
+
+        call.__name__ = call.__qualname__ = self.fn.__name__
+        return jax.jit(call)
 
 
 def jit(fn: Callable | None = None, *, static_argnames: Sequence[str] = ()):
