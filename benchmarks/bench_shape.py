@@ -60,9 +60,9 @@ def rel_error(s, beta, R, t):
     return shapegen.relative_error(s, beta, R, t, n=6000)
 
 
-def time_fit(points, repeats):
+def time_fit(points, repeats, compact="auto"):
     """(first call s, median warm s, fit) of the public batched fit on ``points [B, N, 3]``."""
-    fit = lambda: jax.block_until_ready(shape.fit_superquadrics(points))
+    fit = lambda: jax.block_until_ready(shape.fit_superquadrics(points, compact=compact))
     t0 = time.perf_counter()
     res = fit()
     first = time.perf_counter() - t0
@@ -82,18 +82,22 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--mesh", action="store_true", help="add the mesh-cloud accuracy row")
+    ap.add_argument("--compact", default="auto",
+                    help="comma-separated round compaction settings to time in turn: auto (the "
+                         "default: on a CPU only), on, off. A later setting reuses the programs "
+                         "an earlier one compiled, so only the first one's first_call_s is whole")
     args = ap.parse_args()
+    compacts = [{"auto": "auto", "on": True, "off": False}[c] for c in args.compact.split(",")]
     sizes = [int(s) for s in args.sizes.split(",")]
 
     bench = Bench("shape")
     shapes, clouds = shapegen.make_dataset(min(args.pool, max(sizes)), seed=args.seed)
-    rng = np.random.default_rng(args.seed + 1)
     common = dict(max_points=shape.MAX_POINTS, polish_iters=shape.POLISH_ITERS,
                   round_iters=shape.ROUND_ITERS)
 
-    for n in sizes:
-        pts, truth = make_batch(shapes, clouds, n, rng)
-        first_s, run_s, res = time_fit(pts, args.repeats)
+    for n, compact in ((n, c) for n in sizes for c in compacts):
+        pts, truth = make_batch(shapes, clouds, n, np.random.default_rng([args.seed + 1, n]))
+        first_s, run_s, res = time_fit(pts, args.repeats, compact)
         k = min(n, args.ref_clouds)
         ref_s, errs_ref = 0.0, []
         for i in range(k):  # the baseline is one cloud at a time by design
@@ -112,7 +116,7 @@ def main():
             speedup=ref_per_cloud * n / run_s, median_rel_err=float(np.median(errs)),
             max_rel_err=float(errs.max()), err_clouds=m,
             ref_median_rel_err=float(np.median(errs_ref)),
-            mean_iterations=float(np.mean(res.iterations)), **common,
+            mean_iterations=float(np.mean(res.iterations)), compact=str(compact), **common,
             note=f"SciPy timed on {k} clouds and scaled per cloud; batch > {len(clouds)} repeats "
                  "pool clouds under random yaw")
     if args.mesh:
