@@ -238,13 +238,21 @@ def _log_models(inters, fits, prior, *, n_points, seed, pusher_radius, ids):
     return F.make_priors(pose0, mean, var), models, betas
 
 
-def _log_observations(inters, base_obs=None):
-    """:func:`build_inputs`' observations (host): what does not depend on the fits."""
-    # a robot log's arm hides part of the object: its pixels, from the joint path, are masked
-    arm = [robots.arm_masks(it.robot_joints[1:], it.cameras["observation"].to_camera())
-           if np.asarray(it.robot_joints).size else None for it in inters]
+def _log_observations(inters, base_obs=None, arm=None, occlusion=True):
+    """:func:`build_inputs`' observations (host): what does not depend on the fits. ``arm``:
+    the logs' :func:`_arm_mask` if already made."""
+    arm = [_arm_mask(it) for it in inters] if arm is None else arm
     # re-estimation comes after the push: the offset is interpolated between both windows
-    return F.observations_from_logs(inters, more_occluded=arm, offline=True, base=base_obs)
+    return F.observations_from_logs(inters, more_occluded=arm, offline=True, base=base_obs,
+                                    occlusion=occlusion)
+
+
+def _arm_mask(it):
+    """The pixels a robot log's arm hides from the camera, from its joint path ``[T, H, W]``
+    (None for a log without an arm)."""
+    if not np.asarray(it.robot_joints).size:
+        return None
+    return robots.arm_masks(it.robot_joints[1:], it.cameras["observation"].to_camera())
 
 
 class _PlaceholderFits(NamedTuple):
@@ -684,10 +692,15 @@ def _filter_ahead(item, rows, prior, params, options, chunk, seed) -> None:
     if err is not None:
         return
     try:
-        inters, ids = [it] * rows, [rid] * rows
-        obs = jax.tree.map(jnp.asarray, _log_observations(inters, [base] * rows))
+        inters, ids, bases = [it] * rows, [rid] * rows, [base] * rows
+        # the filter compiles from the observations' shapes: the occlusion (a program of its
+        # own, compiled here next, about 5 s on an H100) leaves the validity per pixel
+        obs = _log_observations(inters, bases, arm=[None] * rows, occlusion=False)
+        obs = jax.tree.map(jnp.asarray, obs._replace(
+            vision_valid=np.broadcast_to(obs.vision_valid[:, :, None], obs.vision.shape)))
         run = _filter_runner(obs, log_keys(seed, ids), params, options, chunk)
         _compile_filter_ahead(run, inters, obs, ids, prior, options, chunk, seed)
+        _log_observations(inters, bases, arm=[_arm_mask(it)] * rows)  # the chunk's packing
     except Exception:  # noqa: BLE001 - the real chunk reads, checks and reports this log
         return
 
