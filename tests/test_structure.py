@@ -28,7 +28,7 @@ JIT_ALLOWED = {
     "sim/robot_mjx.py": 1,  # push_batch (the robot push program)
     "sim/rollout.py": 4,  # push_batch, observations, initial_views programs
     "sim/views.py": 1,  # measure's stereo program
-    "util/compile_cache.py": 4,  # the stored-program wrapper itself (jax.jit of fn and Exported)
+    "util/compile_cache.py": 3,  # the stored-program wrapper itself (jax.jit of fn and Exported)
 }
 
 
