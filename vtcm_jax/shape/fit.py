@@ -253,7 +253,7 @@ def fit_superquadrics(points, mask=None, *, outlier_ratio: float = 0.1, pose: st
         ``compact`` (pack each round into the smallest round bucket: default ``"auto"``, only on a
         CPU, where a round costs in proportion to its lanes; on an accelerator it costs about the
         same at any bucket, and each further bucket is one more round program to trace and
-        compile, about 2.5 s each on an H100).
+        compile, about 3 s each on an H100: benchmarks/README.md).
     Returns a :class:`SuperquadricFit` whose leaves have a leading ``[B]`` axis.
     """
     options = dict(options)
