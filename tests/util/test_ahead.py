@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from logfactory import write_logs
 
+from vtcm_jax.filter import estimator
 from vtcm_jax.io.priors import Prior
 from vtcm_jax.pipelines import reestimate
 from vtcm_jax.util import ahead
@@ -48,6 +49,7 @@ def test_once_per_key_and_failures_ignored(fresh):
 
 
 def test_reestimation_is_unchanged_by_compiling_ahead(tmp_path, monkeypatch, fresh):
+    before = estimator.estimate_batch._cache_size()
     paths = write_logs(tmp_path, 6)
     run = lambda: reestimate.reestimate(paths, prior=Prior("flat"), chunk=4, seed=3,
                                         read_workers=0)
@@ -62,6 +64,8 @@ def test_reestimation_is_unchanged_by_compiling_ahead(tmp_path, monkeypatch, fre
     assert kinds[-2:] == ["estimate_batch", "polish_finish"], fresh
     assert set(kinds) == {"em_round", "estimate_batch", "polish_finish"}, fresh
     assert [k[0] for k in queued[0]] == ["estimate_batch"]
+    # the placeholder's filter served both chunks (none here before, unless another test's)
+    assert estimator.estimate_batch._cache_size() <= before + 1
     key = next(iter(fresh))
     assert ahead.compile_ahead(key, lambda: 1) is fresh[key]
     monkeypatch.setenv(ahead.ENV_AHEAD, "0")

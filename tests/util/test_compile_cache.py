@@ -68,6 +68,19 @@ def test_same_results_as_jax_jit_and_no_trace_in_a_new_process(programs):
     assert len(TRACES) == 2 and len(os.listdir(programs)) == 3
 
 
+def test_one_program_whether_inputs_come_from_the_host_or_a_program(programs):
+    # a stored program's outputs are committed to the device, host arrays are not; jit keys
+    # its programs on that too, so both kinds of input must reach one program
+    f = compile_cache.jit(step, static_argnames=("scale",))
+    p, w, n = _args()
+    host = f(Pair(np.asarray(p.a), np.asarray(p.b)), w, n, scale=2.0)
+    made = f(Pair(host[0].a, jnp.asarray(p.b)), w, n, scale=2.0)  # a program's output
+    ((call, _),) = f.loaded.values()
+    assert call._cache_size() == 1
+    np.testing.assert_allclose(np.asarray(made[0].a), (np.asarray(host[0].a) * 0.5 ** 3
+                                                       + 0.5 ** 2 + 0.5 + 1) * 2.0, rtol=1e-6)
+
+
 def test_other_source_or_a_corrupt_file_exports_again(programs, monkeypatch):
     compile_cache.jit(step, static_argnames=("scale",))(*_args(), scale=1.0)
     (path,) = programs.iterdir()

@@ -136,7 +136,11 @@ class _Stored:
         if key not in self.loaded:
             self.loaded[key] = self._load_or_export(key, tree, avals, static)
         call, out_tree = self.loaded[key]
-        return jax.tree.unflatten(out_tree, call(*leaves))
+        # jit keys a program also on which inputs are committed to a device: a stored
+        # program's outputs are, host arrays are not. Committing every input here gives one
+        # program whatever made them (a filter compiled ahead on host placeholders then serves
+        # the call whose per-pixel validity comes from the device's occlusion program)
+        return jax.tree.unflatten(out_tree, call(*jax.device_put(leaves, jax.devices()[0])))
 
     def _cache_size(self) -> int:
         """Programs compiled or loaded so far (as ``jax.jit``'s, for the recompile tests)."""
