@@ -58,12 +58,13 @@ def test_reestimation_is_unchanged_by_compiling_ahead(tmp_path, monkeypatch, fre
     monkeypatch.setattr(reestimate, "_run_group",
                         lambda *a, **k: queued.append(set(fresh)) or group(*a, **k))
     with_ahead = run()
-    # the EMS rounds below the batch bucket, the finish and the filter were warmed once each,
-    # the filter from the first log before the first chunk was read
+    # the EMS rounds below the batch bucket, the finish, the filter and the packing were
+    # warmed once each, the filter and the packing from the first log before the first chunk
+    # was read
     kinds = sorted(k[0] for k in fresh)
-    assert kinds[-2:] == ["estimate_batch", "polish_finish"], fresh
-    assert set(kinds) == {"em_round", "estimate_batch", "polish_finish"}, fresh
-    assert [k[0] for k in queued[0]] == ["estimate_batch"]
+    assert kinds[-3:] == ["estimate_batch", "observations", "polish_finish"], fresh
+    assert set(kinds) == {"em_round", "estimate_batch", "observations", "polish_finish"}, fresh
+    assert sorted(k[0] for k in queued[0]) == ["estimate_batch", "observations"]
     # the placeholder's filter served both chunks (none here before, unless another test's)
     assert estimator.estimate_batch._cache_size() <= before + 1
     key = next(iter(fresh))

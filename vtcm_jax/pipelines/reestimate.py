@@ -694,15 +694,25 @@ def _filter_ahead(item, rows, prior, params, options, chunk, seed) -> None:
     try:
         inters, ids, bases = [it] * rows, [rid] * rows, [base] * rows
         # the filter compiles from the observations' shapes: the occlusion (a program of its
-        # own, compiled here next, about 5 s on an H100) leaves the validity per pixel
+        # own, 7-9 s to compile on an H100 host) leaves the validity per pixel
         obs = _log_observations(inters, bases, arm=[None] * rows, occlusion=False)
         obs = jax.tree.map(jnp.asarray, obs._replace(
             vision_valid=np.broadcast_to(obs.vision_valid[:, :, None], obs.vision.shape)))
         run = _filter_runner(obs, log_keys(seed, ids), params, options, chunk)
         _compile_filter_ahead(run, inters, obs, ids, prior, options, chunk, seed)
-        _log_observations(inters, bases, arm=[_arm_mask(it)] * rows)  # the chunk's packing
+        # the chunk's packing (its occlusion program) in the background too: this thread then
+        # waits for the first chunk and starts its fit seconds earlier
+        ahead.compile_ahead(_observations_key(inters), lambda: _log_observations(
+            inters, bases, arm=[_arm_mask(it)] * rows).vision_valid)
     except Exception:  # noqa: BLE001 - the real chunk reads, checks and reports this log
         return
+
+
+def _observations_key(inters) -> tuple:
+    """The :func:`util.ahead` key of packing ``inters``' observations (their programs' shapes:
+    rows, the first log's images, whether it has an arm)."""
+    it = inters[0]
+    return ("observations", len(inters), np.shape(it.images), np.asarray(it.robot_joints).size > 0)
 
 
 def _run_group(items, prior, params, options, chunk, seed, doc, fail, warn, whole=False,
@@ -723,6 +733,7 @@ def _run_group(items, prior, params, options, chunk, seed, doc, fail, warn, whol
     # the fit (device rounds driven from a thread that mostly waits) runs while the host packs
     # the observations; the schema puts the table at z = 0 and every logged object rests on it
     fitting = _FITTER.submit(fit_superquadrics, pts, mask, table=True)
+    ahead.wait_for(_observations_key(inters))  # its programs, if _filter_ahead compiles them
     obs = jax.tree.map(jnp.asarray, _log_observations(inters, [o for *_, o in padded]))
     run = _filter_runner(obs, log_keys(seed, ids), params, options, chunk)
     # the filter compiles while the shapes are fitted (util.ahead), unless it started already

@@ -90,6 +90,13 @@ def wait_ahead(fut: Future | None) -> None:
         pass
 
 
+def wait_for(key: Hashable) -> None:
+    """:func:`wait_ahead` for the run of ``key``, if one was queued in this process."""
+    with _LOCK:
+        fut = _DONE.get(key)
+    wait_ahead(fut)
+
+
 def drop_ahead(futs) -> None:
     """Cancel the runs that have not started (a fit that ended before needing them)."""
     for f in futs:
