@@ -21,6 +21,7 @@ from vtcm_jax.util.ahead import ahead_wanted as ahead_wanted
 from vtcm_jax.util.ahead import compile_ahead as compile_ahead
 from vtcm_jax.util.ahead import drop_ahead as drop_ahead
 from vtcm_jax.util.ahead import wait_ahead as wait_ahead
+from vtcm_jax.util.ahead import wait_for as wait_for
 from vtcm_jax.util.compile_cache import ENV_DIR as ENV_DIR
 from vtcm_jax.util.compile_cache import ENV_OFF as ENV_OFF
 from vtcm_jax.util.compile_cache import cache_dir as cache_dir
