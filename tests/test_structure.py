@@ -27,6 +27,7 @@ JIT_ALLOWED = {
     "shape/segmentation.py": 1,  # segment
     "sim/robot_mjx.py": 1,  # push_batch (the robot push program)
     "sim/rollout.py": 4,  # push_batch, observations, initial_views programs
+    "sim/sensors.py": 1,  # push_readings
     "sim/views.py": 1,  # measure's stereo program
     "util/compile_cache.py": 3,  # the stored-program wrapper itself (jax.jit of fn and Exported)
 }

@@ -61,6 +61,7 @@ after the tare and removes the drift's linear part.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import jax
@@ -283,6 +284,9 @@ def tare(readings, n0: int):
     return readings[n0:] - jnp.mean(readings[:n0], axis=0)
 
 
+# one program per batch shape: run op by op under vmap, the two low-pass scans cost about a second a
+# call (a CLI batch, a push of `vtcm demo --max-pushes`), more than the MJX push it follows
+@functools.partial(jax.jit, static_argnames=("dt", "oversample", "approach_s", "retreat_s"))
 def push_readings(force, key, params: ForceSensorParams, *, dt: float,
                   oversample: int = FT300_OVERSAMPLE, approach_s: float = APPROACH_S,
                   retreat_s: float = RETREAT_S, extra_std: float = 0.0):
