@@ -44,13 +44,15 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-# The slowest files first (seconds on the 2-core CPU, `pytest --durations`, 2026-12-18), with
-# `--no-loadscope-reorder` (pyproject), so xdist hands them out first and the two workers end
-# together; the rest keep their order.
-SLOW_FILES = ("pipelines/test_e2e.py", "sim/test_robot_mjx.py", "test_notebooks.py",
-              "shape/test_ems.py", "pipelines/test_study.py", "filter/test_learn.py",
-              "sim/test_sim.py", "test_entry_points.py", "filter/test_mass_update.py",
-              "filter/test_properties.py", "sim/test_robots.py")
+# The slowest files first (seconds on the 2-core CPU, `pytest --durations`, 2026-12-24: e2e 344,
+# EMS 208, notebooks 177, robot MJX 174, CM-GP 117, sim 89, ...), with `--no-loadscope-reorder`
+# (pyproject), so xdist hands them out first and the two workers end together; the rest keep
+# their order.
+SLOW_FILES = ("pipelines/test_e2e.py", "shape/test_ems.py", "test_notebooks.py",
+              "sim/test_robot_mjx.py", "cmgp/test_cmgp.py", "sim/test_sim.py",
+              "test_entry_points.py", "pipelines/test_study.py", "sim/test_robots.py",
+              "filter/test_estimator.py", "filter/test_mass_update.py",
+              "pipelines/test_resume_kill.py", "filter/test_properties.py", "filter/test_learn.py")
 
 
 def pytest_collection_modifyitems(items):
