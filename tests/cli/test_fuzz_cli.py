@@ -202,6 +202,24 @@ def test_bad_log_is_named_once(case, mutate, want, pool, tmp_path, capsys):
     assert want in doc["errors"][case]
 
 
+def test_collapsed_weights_are_named(pool, tmp_path, capsys):
+    """A log whose forces say 300 times the mass (tens of kg under the 0.5 +- 0.25 kg prior) puts
+    every weight on one sigma point: its too-small std is estimated but named on stderr."""
+    _, paths, _ = pool
+    heavy = tmp_path / "heavy.h5"
+    shutil.copyfile(paths[0], heavy)
+    _h5(lambda f: f["steps/forces"].__setitem__(Ellipsis, f["steps/forces"][()] * 300))(
+        str(heavy))
+    out = tmp_path / "r.json"
+    rc, _, err = _run(capsys, ["estimate", str(heavy), str(paths[0]), "--out", str(out), *FAST])
+    assert rc == 0, err
+    doc = json.loads(out.read_text())
+    h = {k.rsplit("/", 1)[-1]: r["health"]["min_ess"] for k, r in doc["results"].items()}
+    assert h["heavy"] < 1.1 <= h[os.path.basename(paths[0])[:-3]], h
+    warned = [ln for ln in err.splitlines() if "weights_collapsed" in ln]
+    assert len(warned) == 1 and str(heavy) in warned[0] and "every weight on one" in warned[0]
+
+
 def test_mixed_folder_keeps_every_good_result(pool, tmp_path, capsys):
     """Truncated and NaN files among good ones: one line each, and every good result (a log
     with NaN-masked image frames and force readings is good: the filter masks them)."""
@@ -233,6 +251,17 @@ def test_mixed_folder_keeps_every_good_result(pool, tmp_path, capsys):
         assert np.all(np.isfinite(r["mass_trajectory"])) and r["health"]["nonfinite"] == 0
     assert "4 interactions estimated, 2 failed" in stdout
     assert stat.S_IMODE(os.stat(out).st_mode) == 0o640  # 0o666 & ~umask
+
+
+def test_a_log_gets_its_numbers_from_its_stem_not_from_the_command_line():
+    """An id is the path relative to the inputs' common folder: the same log is ``run1/a-0``
+    beside another folder and ``a-0`` alone. Its key must not change with that."""
+    from vtcm_jax.pipelines.reestimate import id_hash, log_key
+
+    assert id_hash("run1/a-0") == id_hash("a-0") == id_hash("x/y/a-0")
+    np.testing.assert_array_equal(np.asarray(log_key(3, "run1/a-0")),
+                                  np.asarray(log_key(3, "a-0")))
+    assert id_hash("a-0") != id_hash("a-1")
 
 
 def test_log_keys_equal_the_single_keys():
@@ -468,7 +497,36 @@ ARG_CASES = [
      "c.npy", None),
     ("bench-unknown", lambda t, p: ["bench", "--only", "nosuch", "--out", str(t / "b")], 2,
      "unknown benchmark", "b"),
+    ("bench-only-empty", lambda t, p: ["bench", "--only", "", "--out", str(t / "b")], 2,
+     "--only: no benchmark named", "b"),
+    # shorter than the 0.1 s control step (ray casting had no frame), or not a multiple of it
+    ("simulate-duration-below-step", lambda t, p: ["simulate", "--objects", _spec(t), "--out",
+                                                   str(t / "sim"), "--duration", "0.05"], 2,
+     "--duration: must be a multiple of the 0.1 s control step", "sim"),
+    ("simulate-duration-off-step", lambda t, p: ["simulate", "--objects", _spec(t), "--out",
+                                                 str(t / "sim"), "--duration", "0.15"], 2,
+     "--duration", "sim"),
+    ("simulate-spec-utf16", lambda t, p: ["simulate", "--objects", _write_bytes(
+        t / "s.json", '{"objects": []}'.encode("utf-16")), "--out", str(t / "sim")], 2,
+     "is not UTF-8 text", "sim"),
+    ("estimate-prior-negative-mass", lambda t, p: [
+        "estimate", p[1][0], "--prior", _write(t / "pr.json", '{"X": [[1, 1, 0.03, 0.03, 0.03]], '
+                                               '"y": [-0.3]}'), "--out", str(t / "r.json")], 2,
+     "y (masses, kg) must be > 0, got -0.3", "r.json"),
+    ("estimate-prior-millimetres", lambda t, p: [
+        "estimate", p[1][0], "--prior", _write(t / "pr.json", '{"X": [[1, 1, 30, 30, 30]], '
+                                               '"y": [0.3]}'), "--out", str(t / "r.json")], 2,
+     "is the dataset in millimetres?", "r.json"),
+    ("estimate-prior-string-mean", lambda t, p: [
+        "estimate", p[1][0], "--prior", _write(t / "pr.json", '{"mass_mean": "0.5", '
+                                               '"mass_std": 0.1}'), "--out", str(t / "r.json")],
+     2, "needs numeric mass_mean and mass_std", "r.json"),
 ]
+
+
+def _write_bytes(path, data: bytes):
+    path.write_bytes(data)
+    return str(path)
 
 
 def _object_npy(t):

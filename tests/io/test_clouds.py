@@ -29,11 +29,25 @@ def test_load_npy_xyz_csv_ply(tmp_path, cloud):
         np.testing.assert_allclose(got, cloud, atol=1e-6, err_msg=name)
 
 
-def test_load_mesh_gives_vertices(tmp_path):
-    mesh = trimesh.creation.icosphere(subdivisions=2, radius=0.05)
-    mesh.export(tmp_path / "m.obj")
-    got = pointcloud.load_cloud(str(tmp_path / "m.obj"))
-    np.testing.assert_allclose(np.linalg.norm(got, axis=1), 0.05, rtol=1e-5)
+def test_load_mesh_samples_its_surface(tmp_path):
+    """A mesh file gives MESH_SAMPLES points uniform on its surface (a box mesh has only 8
+    vertices), the same points every time."""
+    half = np.array([0.03, 0.02, 0.015])
+    trimesh.creation.box(2 * half).export(tmp_path / "b.stl")
+    got = pointcloud.load_cloud(str(tmp_path / "b.stl"))
+    assert got.shape == (pointcloud.MESH_SAMPLES, 3)
+    r = np.abs(got) / half
+    on = np.isclose(r, 1.0, atol=1e-5)
+    assert on.any(1).all() and (r <= 1 + 1e-5).all()  # every point on a face
+    # faces hit in proportion to their area: the pair normal to axis k has area 4 prod(half)/h_k
+    share = on.sum(0) / on.sum()
+    area = np.prod(half) / half
+    np.testing.assert_allclose(share, area / area.sum(), atol=0.03)
+    np.testing.assert_array_equal(pointcloud.load_cloud(str(tmp_path / "b.stl")), got)
+    sphere = trimesh.creation.icosphere(subdivisions=2, radius=0.05)
+    sphere.export(tmp_path / "m.obj")
+    pts = pointcloud.load_cloud(str(tmp_path / "m.obj"))
+    np.testing.assert_allclose(np.linalg.norm(pts, axis=1), 0.05, rtol=0.02)  # on its facets
 
 
 @pytest.mark.parametrize("content, match", [

@@ -100,6 +100,16 @@ def _spec(**obj):
     (dict(shape={"type": "prism", "sides": 2, "radius": 0.1, "half_height": 0.1}),
      "objects[1].shape.sides: must be an integer >= 3"),
     (dict(name="ok"), "objects[1].name: duplicate name 'ok'"),
+    (dict(mass=True), "objects[1].mass: not a number: True"),  # JSON true is not 1 kg
+    (dict(mass="0.5"), "objects[1].mass: not a number: '0.5'"),
+    # what the cameras cannot see: a box given in millimetres, a speck
+    (dict(shape={"type": "box", "half_extents": [30, 20, 20]}),
+     "objects[1].shape: semi-axes [30.0, 20.0, 20.0] m are outside [0.005, 0.15] m"),
+    (dict(shape={"type": "cylinder", "radius": 0.0002, "half_height": 0.01}),
+     "objects[1].shape: semi-axes"),
+    (dict(mass=0.0005), "objects[1].mass: 0.0005 kg is below 0.001 kg"),
+    # friction x mass x g = 0.3 x 50 x 9.81 = 147 N: the pad's servo would sink 7 mm
+    (dict(mass=50.0), "objects[1]: sliding force friction x mass x g = 147 N is above the 30 N"),
 ])
 def test_bad_spec_names_the_field(obj, msg):
     with pytest.raises(InputError, match=None) as e:
@@ -134,6 +144,15 @@ def test_spec_types_and_mesh_file(tmp_path):
         bad = tmp_path / "bad.json"
         bad.write_text("{")
         sets.load_objects(str(bad))
+    # UTF-16 (what PowerShell's > writes) and Latin-1 are named, a byte-order mark is accepted
+    (tmp_path / "u16.json").write_text(json.dumps(spec), encoding="utf-16")
+    with pytest.raises(InputError, match=r"u16.json is not UTF-8 text \(byte 0\)"):
+        sets.load_objects(str(tmp_path / "u16.json"))
+    (tmp_path / "bom.json").write_text(json.dumps(spec), encoding="utf-8-sig")
+    assert [o.name for o in sets.load_objects(str(tmp_path / "bom.json"))] == list("mpqe")
+    (tmp_path / "dir.json").mkdir()
+    with pytest.raises(InputError, match="dir.json is a folder, not a JSON spec file"):
+        sets.load_objects(str(tmp_path / "dir.json"))
     with pytest.raises(InputError, match="cannot read mesh|holds no 3-D mesh"):
         (tmp_path / "junk.stl").write_text("not a mesh")
         O.parse_spec({"objects": [{"name": "j", "shape": {"type": "mesh", "path": "junk.stl"},

@@ -108,8 +108,10 @@ def run(args) -> int:
             "clone the repository and `pip install -e .`"
         )
     scripts = _SETS["quick" if args.quick else "gpu" if args.gpu else "cpu"]
-    if args.only:
-        want = {_stem(w.strip()) for w in args.only.split(",")}
+    if args.only is not None:
+        want = {_stem(w.strip()) for w in args.only.split(",") if w.strip()}
+        if not want:
+            raise InputError("--only: no benchmark named (e.g. --only filter,render)")
         unknown = want - {_stem(s[0]) for s in scripts}
         if unknown:
             raise InputError(f"--only: unknown benchmark(s) {', '.join(sorted(unknown))}")

@@ -20,10 +20,11 @@ from vtcm_jax.io.clouds import load_cloud
 from vtcm_jax.util.padding import capacity
 
 _HELP = """\
-Fit a superquadric to a point cloud by EMS (Liu et al. 2022; METHOD.md Sec. 2).
+Fit a superquadric to a point cloud by EMS (Liu et al. 2022).
 
 Input: a cloud file in metres, world frame (table plane z = 0, z up): .npy (N x 3), .xyz/.txt/
-.pts/.csv (first three columns), or anything trimesh reads (.ply, .obj, .stl, ...). Rows with
+.pts/.csv (first three columns; header lines start with #), or anything trimesh reads (.ply,
+.obj, .stl, ...): a point cloud as it is, a mesh as 2,000 points drawn on its surface. Rows with
 NaN/inf are dropped with a warning; fewer than 10 points, a flat or linear cloud, or a file that
 is not a point cloud is an error (exit 2).
 

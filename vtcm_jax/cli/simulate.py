@@ -13,7 +13,7 @@ from vtcm_jax.cli.common import add_command
 from vtcm_jax.errors import InputError, check_seed
 from vtcm_jax.io.files import check_output_dir
 from vtcm_jax.io.logs import read_settings, write_interaction
-from vtcm_jax.sim import robots, sensors
+from vtcm_jax.sim import robots, rollout, sensors
 from vtcm_jax.sim.dataset import run_pushes, sample_pushes
 from vtcm_jax.sim.rollout import spec_key
 from vtcm_jax.sim.sets import load_objects
@@ -69,8 +69,10 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--seed", type=int, default=0,
                    help="seed of the push choice and the noise (integer >= 0, default 0)")
-    p.add_argument("--pushes", type=int, default=1, metavar="K", help="pushes per object")
-    p.add_argument("--duration", type=float, default=5.0, help="push duration, s (default 5)")
+    p.add_argument("--pushes", type=int, default=1, metavar="K",
+                   help="pushes per object (default 1)")
+    p.add_argument("--duration", type=float, default=5.0,
+                   help="push duration, s: a multiple of the 0.1 s control step (default 5)")
     p.add_argument("--batch", type=int, default=32, help="pushes per MJX batch (default 32)")
     p.add_argument("--force-noise", type=float, default=0.0, metavar="N",
                    help="std of extra white force noise on top of the sensor model, N per "
@@ -104,8 +106,10 @@ def run(args) -> int:
         raise InputError("--pushes: must be >= 1")
     if args.batch < 1:
         raise InputError("--batch: must be >= 1")
-    if not args.duration > 0 or args.duration > 60:
-        raise InputError("--duration: must be in (0, 60] s")
+    steps = args.duration / rollout.DT
+    if not rollout.DT <= args.duration <= 60 or abs(steps - round(steps)) > 1e-6:
+        raise InputError(f"--duration: must be a multiple of the {rollout.DT:g} s control step "
+                         f"in [{rollout.DT:g}, 60] s, got {args.duration:g}")
     for flag, v in (("--force-noise", args.force_noise), ("--depth-noise", args.depth_noise)):
         if not v >= 0:
             raise InputError(f"{flag}: must be >= 0")

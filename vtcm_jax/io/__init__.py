@@ -16,6 +16,7 @@ from vtcm_jax.io import priors as priors
 from vtcm_jax.io import slab as slab
 from vtcm_jax.io.clouds import CLOUD_SUFFIXES as CLOUD_SUFFIXES
 from vtcm_jax.io.clouds import EXTENT_RANGE as EXTENT_RANGE
+from vtcm_jax.io.clouds import MESH_SAMPLES as MESH_SAMPLES
 from vtcm_jax.io.clouds import MIN_POINTS as MIN_POINTS
 from vtcm_jax.io.clouds import SUBSAMPLE_SEED as SUBSAMPLE_SEED
 from vtcm_jax.io.clouds import depth_to_points as depth_to_points

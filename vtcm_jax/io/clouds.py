@@ -67,8 +67,8 @@ def load_cloud(path: str) -> np.ndarray:
 
     ``.npy`` (N x 3 array), ``.xyz``/``.txt``/``.pts``/``.csv`` (whitespace or comma separated,
     first three columns), and anything :func:`trimesh.load` reads (``.ply``, ``.obj``, ``.stl``,
-    ...; a mesh gives its vertices).
-    """
+    ...): a point cloud gives its points, a mesh :data:`MESH_SAMPLES` points drawn uniformly
+    on its surface (seeded: the same file gives the same cloud)."""
     if not os.path.isfile(path):
         raise InputError(f"{path}: no such file")
     ext = os.path.splitext(path)[1].lower()
@@ -102,6 +102,7 @@ def load_cloud(path: str) -> np.ndarray:
     return pts
 
 
+MESH_SAMPLES = 2000  # points drawn on a mesh file's surface (a view's cloud has about as many)
 EXTENT_RANGE = (0.005, 2.0)  # m: the objects a tabletop push handles
 _UNITS = (("mm", 1e-3), ("cm", 1e-2), ("um", 1e-6), ("km", 1e3))
 
@@ -155,15 +156,18 @@ def _load_trimesh(path: str) -> np.ndarray:
     except Exception as e:
         raise InputError(f"{path}: not a point cloud or mesh trimesh can read "
                          f"({type(e).__name__})") from None
-    if isinstance(geom, trimesh.Scene):
-        geoms = list(geom.dump()) if hasattr(geom, "dump") else list(geom.geometry.values())
-        verts = [np.asarray(g.vertices) for g in geoms if hasattr(g, "vertices")]
-        if not verts:
-            raise InputError(f"{path}: no points in the file")
-        return np.concatenate(verts)
-    if not hasattr(geom, "vertices"):
-        raise InputError(f"{path}: not a point cloud ({type(geom).__name__})")
-    return np.asarray(geom.vertices, dtype=np.float64)
+    geoms = (list(geom.dump()) if hasattr(geom, "dump") else list(geom.geometry.values())) \
+        if isinstance(geom, trimesh.Scene) else [geom]
+    meshes = [g for g in geoms if isinstance(g, trimesh.Trimesh) and len(g.faces)]
+    if meshes:  # a surface: points on it, not its vertices (a box mesh has only 8)
+        m = trimesh.util.concatenate(meshes)
+        if m.area > 0:
+            return np.asarray(trimesh.sample.sample_surface(m, MESH_SAMPLES, seed=0)[0],
+                              dtype=np.float64)
+    verts = [np.asarray(g.vertices) for g in geoms if hasattr(g, "vertices")]
+    if not verts:
+        raise InputError(f"{path}: no points in the file ({type(geom).__name__})")
+    return np.concatenate(verts).astype(np.float64)
 
 
 def is_cloud_file(path: str) -> bool:

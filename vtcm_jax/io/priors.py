@@ -98,6 +98,8 @@ def load_prior(spec: str, *, default_gp: str) -> Prior:
         raise InputError(f"--prior: {path}: expected a JSON object")
     if "mass_mean" in doc:
         try:
+            if any(isinstance(doc.get(k), (bool, str)) for k in ("mass_mean", "mass_std")):
+                raise TypeError  # JSON true or "0.5": not a number
             mean, std = float(doc["mass_mean"]), float(doc["mass_std"])
         except (KeyError, TypeError, ValueError):
             raise InputError(
@@ -122,5 +124,11 @@ def load_prior(spec: str, *, default_gp: str) -> Prior:
                              f"{list(X.shape)} and y {list(y.shape)}")
         if not (np.all(np.isfinite(X)) and np.all(np.isfinite(y))):
             raise InputError(f"--prior: {path}: X and y must be finite")
+        if np.any(y <= 0):
+            raise InputError(f"--prior: {path}: y (masses, kg) must be > 0, got "
+                             f"{float(y[y <= 0][0]):g}")
+        if np.any(X[:, 2:] <= 0) or np.any(X[:, 2:] > 2.0):
+            raise InputError(f"--prior: {path}: X's semi-axes (columns 3-5) must be in (0, 2] "
+                             "m (is the dataset in millimetres?)")
         return Prior("cm", data=(X, y), gp_model=model, **src)
     raise InputError(f"--prior: {path}: expected mass_mean/mass_std or X/y fields")

@@ -34,6 +34,7 @@ from vtcm_jax.pipelines.demo import run_loop as run_loop
 from vtcm_jax.pipelines.demo import run_orders as run_orders
 from vtcm_jax.pipelines.demo import waiting_pad as waiting_pad
 from vtcm_jax.pipelines.reestimate import CLOUD_POINTS as CLOUD_POINTS
+from vtcm_jax.pipelines.reestimate import COLLAPSED_ESS as COLLAPSED_ESS
 from vtcm_jax.pipelines.reestimate import LOG_SUFFIXES as LOG_SUFFIXES
 from vtcm_jax.pipelines.reestimate import build_inputs as build_inputs
 from vtcm_jax.pipelines.reestimate import id_hash as id_hash

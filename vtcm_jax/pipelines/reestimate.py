@@ -18,10 +18,11 @@ a dataset of (shape, mass) pairs, or one fixed Gaussian.
 
 Nothing is lost and nothing is silent: results are keyed by stable ids (the path relative to the
 inputs' common folder, :func:`stable_ids`; colliding ids are reported), each log's PRNG key is
-derived from its id and the seed (:func:`log_key`), so a result does not depend on its batch
-mates or its chunk, and the settings (prior, seed, C, filter options and noise, version) are
-stored with the results: a resume with other settings is refused (:func:`open_results`). A bad
-log is reported by name, recorded under ``errors``, and the batch goes on.
+derived from its file stem and the seed (:func:`log_key`), so a result does not depend on its
+batch mates, its chunk or the folder names of the command line, and the settings (prior, seed,
+C, filter options and noise, version) are stored with the results: a resume with other settings
+is refused (:func:`open_results`). A bad log is reported by name, recorded under ``errors``, and
+the batch goes on.
 """
 
 from __future__ import annotations
@@ -105,13 +106,17 @@ def stable_ids(paths: Iterable[str], root: str | None = None):
 
 
 def id_hash(rid: str) -> int:
-    """A 32-bit hash of a result id (SHA-256, so it is the same in every process)."""
-    return int.from_bytes(hashlib.sha256(rid.encode()).digest()[:4], "little")
+    """A 32-bit hash of a result id's last part, the log's file stem (SHA-256, so it is the same
+    in every process). Only the stem: an id is the path relative to the folder the inputs share,
+    so ``a/x`` in one command line is ``x`` in another, and the same log must get the same
+    numbers."""
+    return int.from_bytes(hashlib.sha256(rid.rsplit("/", 1)[-1].encode()).digest()[:4], "little")
 
 
 def log_key(seed: int, rid: str):
     """The PRNG key of one log: ``fold_in(PRNGKey(seed), id_hash(id))``. A result depends on
-    its id and the seed only, never on its batch mates or its chunk."""
+    its file stem and the seed only, never on its batch mates, its chunk or how the command line
+    names its folder."""
     return jax.random.fold_in(jax.random.PRNGKey(seed), id_hash(rid))
 
 
@@ -620,6 +625,13 @@ class _Gather:
                 for it, obs, notes, err in out]
 
 
+COLLAPSED_ESS = 1.1
+"""A run whose smallest effective sample size falls below this put (nearly) all its weight on
+one sigma point at some step: reported as unhealthy. Healthy runs of the CLI's tests and of
+simulated logs keep ESS >= 1.7 at C = 16 and >= 5 at C = 100; a 50 kg box under the 0.5 kg
+prior gave 1.00."""
+
+
 def _health(res, i: int) -> dict:
     """Per-log health record: the smallest effective sample size, the count of non-finite
     values in the filter's outputs, and every field of the filter's own health record when it
@@ -760,10 +772,15 @@ def _run_group(items, prior, params, options, chunk, seed, doc, fail, warn, whol
             continue
         counts = {k: v for k, v in health.items()
                   if k not in ("min_ess", "nonfinite") and isinstance(v, int) and v > 0}
+        if health["min_ess"] < COLLAPSED_ESS:
+            counts["weights_collapsed"] = 1
         if health["nonfinite"] or counts:
             warn(f"{p}: unhealthy filter run ("
                  + ", ".join(f"{k} {v}" for k, v in {"nonfinite": health["nonfinite"],
-                                                     **counts}.items() if v) + ")")
+                                                     **counts}.items() if v)
+                 + (f"; min ESS {health['min_ess']:.2f} of {options.n_sigma}: every weight on "
+                    "one sigma point, so the std is too small: is the mass or the friction far "
+                    "outside the prior?" if "weights_collapsed" in counts else "") + ")")
         rec = {
             "id": rid,
             "file": p,

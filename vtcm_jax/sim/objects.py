@@ -26,7 +26,9 @@ Shape types (lengths in m; ``ax >= ay`` is not required, the spec is used as giv
 * ``mesh``: ``path`` to an STL/OBJ file (relative to the JSON file), optional ``scale``; the
   convex hull is used, re-centred at its centre of mass with its lowest point at ``-az``.
 
-Every error names the field: ``objects[3].mass: must be > 0``.
+Every error names the field: ``objects[3].mass: must be > 0``. Objects the scene cannot see or
+push are refused: semi-axes outside :data:`SIZE_RANGE`, a mass below :data:`MASS_MIN`, or a
+sliding force ``friction m g`` above :data:`FORCE_MAX`.
 
 Ground-truth ``beta`` for non-superquadric shapes (used by the analytic push model and for
 evaluation): boxes get ``eps = 0.1`` (EPS_MIN, the nearest superquadric), cylinders
@@ -306,6 +308,9 @@ def _num(d, key, where, *, positive=True, length=None):
     if key not in d:
         raise InputError(f"{where}.{key}: missing")
     v = d[key]
+    if isinstance(v, (bool, str)) or (isinstance(v, list) and any(
+            isinstance(x, (bool, str)) for x in v)):  # JSON true is not 1 kg, "0.5" not 0.5
+        raise InputError(f"{where}.{key}: not a number: {v!r}")
     try:
         a = np.asarray(v, dtype=np.float64)
     except (TypeError, ValueError):
@@ -319,6 +324,34 @@ def _num(d, key, where, *, positive=True, length=None):
     if positive and np.any(a <= 0):
         raise InputError(f"{where}.{key}: must be > 0")
     return a.tolist() if length is not None else float(a)
+
+
+SIZE_RANGE = (0.005, 0.15)
+"""m, the semi-axes a spec may give (1 to 30 cm across): the 64 x 64 observation camera sees
+22 cm at the object (3.4 mm a pixel) and the initial views about 50 cm."""
+MASS_MIN = 0.001
+"""kg: below a gram the sliding force (3 mN at friction 0.3) is under the FT 300-S's 10 mN step."""
+FORCE_MAX = 30.0
+"""N, the largest sliding force ``friction m g`` a spec may ask for: the pad's position servo
+(:data:`vtcm_jax.sim.scene.KP`, 20 kN/m) lags 1.5 mm behind its path there; beyond it the pad
+sinks into the object."""
+
+
+def _check_physical(spec: ObjectSpec, w: str):
+    """Refuse objects the scene cannot see or push (sizes, mass and force above)."""
+    ax = np.asarray(spec.beta[2:], np.float64)
+    lo, hi = SIZE_RANGE
+    if ax.min() < lo or ax.max() > hi:
+        raise InputError(f"{w}.shape: semi-axes {np.round(ax, 4).tolist()} m are outside "
+                         f"[{lo:g}, {hi:g}] m, what the scene's cameras can see (is the size "
+                         "in metres?)")
+    if spec.mass < MASS_MIN:
+        raise InputError(f"{w}.mass: {spec.mass:g} kg is below {MASS_MIN:g} kg: its sliding "
+                         "force would be under the force sensor's resolution")
+    f = spec.friction * spec.mass * 9.81
+    if f > FORCE_MAX:
+        raise InputError(f"{w}: sliding force friction x mass x g = {f:.0f} N is above the "
+                         f"{FORCE_MAX:g} N the pusher can apply without sinking into the object")
 
 
 def parse_spec(data, base_dir: str = ".") -> list[ObjectSpec]:
@@ -394,6 +427,7 @@ def parse_spec(data, base_dir: str = ".") -> list[ObjectSpec]:
                 raise InputError(f"{ws}.path: file not found: {full}")
             scale = _num(sh, "scale", ws) if "scale" in sh else 1.0
             spec = mesh_from_file(name, full, mass, fr, scale=scale, where=f"{ws}.path")
+        _check_physical(spec, w)
         out.append(spec)
     return out
 

@@ -18,12 +18,21 @@ def load_objects(arg: str) -> list[ObjectSpec]:
     """A built-in set by name (:data:`SETS`) or the specs of the JSON file at path ``arg``."""
     if arg in SETS:
         return SETS[arg]()
+    if os.path.isdir(arg):
+        raise InputError(f"--objects: {arg} is a folder, not a JSON spec file")
     if not os.path.isfile(arg):
         raise InputError(f"--objects: no such file {arg!r} (use 'paper30', 'household' or a "
                          "JSON spec)")
     try:
-        with open(arg) as f:
-            data = json.load(f)
+        with open(arg, "rb") as f:
+            raw = f.read()
+        # utf-8-sig: a byte-order mark (what some Windows editors write) is not an error
+        data = json.loads(raw.decode("utf-8-sig"))
+    except UnicodeDecodeError as e:
+        raise InputError(f"--objects: {arg} is not UTF-8 text (byte {e.start}); save the spec "
+                         "as UTF-8 JSON") from None
     except json.JSONDecodeError as e:
         raise InputError(f"--objects: {arg} is not valid JSON (line {e.lineno})") from None
+    except OSError as e:
+        raise InputError(f"--objects: cannot read {arg} ({e.strerror})") from None
     return parse_spec(data, os.path.dirname(os.path.abspath(arg)))
