@@ -99,6 +99,7 @@ def test_bad_inputs_exit_2_with_one_line(case, tmp_path, capsys, clouds):
     assert err.count("\n") == 1 and err.startswith("vtcm: error:"), err
     want = {"missing": "no such file", "empty": "empty", "few": "need at least 10",
             "nan": "finite", "plane": "plane", "line": "line", "text": "t.ply",
-            "ratio": "outlier_ratio", "both": "exactly one", "neither": "exactly one",
+            "ratio": "--outlier-ratio: must be in (0, 1)", "both": "exactly one",
+            "neither": "exactly one",
             "nodir": "not a directory"}[case]
     assert want in err, err

@@ -497,6 +497,8 @@ ARG_CASES = [
      "c.npy", None),
     ("bench-unknown", lambda t, p: ["bench", "--only", "nosuch", "--out", str(t / "b")], 2,
      "unknown benchmark", "b"),
+    ("fit-shape-outlier-ratio-one", lambda t, p: ["fit-shape", "x.npy", "--outlier-ratio", "1"],
+     2, "--outlier-ratio: must be in (0, 1), got 1", None),
     ("bench-only-empty", lambda t, p: ["bench", "--only", "", "--out", str(t / "b")], 2,
      "--only: no benchmark named", "b"),
     # shorter than the 0.1 s control step (ray casting had no frame), or not a multiple of it

@@ -124,5 +124,6 @@ def test_cli_simulates_with_mjx_and_resumes(run, tmp_path, capsys):
         f.attrs["settings"] = json.dumps({"seed": 9})
     assert main(args) == 2
     err = capsys.readouterr().err.strip()
-    assert "block-0.h5 was made with other settings" in err and len(err.splitlines()) == 1
+    assert "block-0.h5 was made with other settings (seed 9 -> 3, " in err, err
+    assert len(err.splitlines()) == 1
     assert json.loads(read_interaction(str(out / "block-0.h5")).settings) == {"seed": 9}

@@ -173,7 +173,23 @@ def _logged(pushes, path, settings: str) -> set:
         except InputError as e:
             raise InputError(f"{e}; move it away to simulate again") from None
         if theirs != settings:
-            raise InputError(f"{f} was made with other settings (or by another program); "
+            raise InputError(f"{f} was made with other settings ({_changed(theirs, settings)}); "
                              f"use another --out, or move it away to simulate again")
         done.add((p.obj, p.k))
     return done
+
+
+def _changed(theirs: str, ours: str) -> str:
+    """What differs between two settings documents (JSON text), e.g. ``seed 0 -> 1``."""
+    try:
+        a, b = json.loads(theirs), json.loads(ours)
+    except (TypeError, ValueError):
+        return "or by another program"
+    if not isinstance(a, dict):
+        return "or by another program"
+    short = lambda v: (r if len(r := repr(v)) <= 40 else r[:37] + "...")
+    keys = sorted(set(a) | set(b), key=lambda k: (k not in a or k not in b, k))  # changed first
+    diff = [f"{k} {short(a.get(k))} -> {short(b.get(k))}" for k in keys if a.get(k) != b.get(k)]
+    if not diff:
+        return "or by another program"
+    return ", ".join(diff[:3]) + (f" and {len(diff) - 3} more" if len(diff) > 3 else "")

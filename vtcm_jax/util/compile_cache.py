@@ -63,7 +63,8 @@ def enable() -> str | None:
     try:
         os.makedirs(d, exist_ok=True)
     except OSError as e:
-        sys.stderr.write(f"vtcm: warning: {ENV_DIR}: cannot create {d} ({e.strerror}); "
+        src = ENV_DIR if os.environ.get(ENV_DIR, "").strip() else "the cache folder"
+        sys.stderr.write(f"vtcm: warning: {src}: cannot create {d} ({e.strerror}); "
                          "compiling without the persistent cache\n")
         return None
 
