@@ -57,7 +57,8 @@ Units: m, kg, N, s.
 
 def register(subparsers) -> None:
     """Add the ``vtcm demo`` parser to ``sub`` (argparse subparsers) with ``func = run``."""
-    p = add_command(subparsers, "demo", "run the framework end to end on paper30 (MJX, CPU)", _HELP)
+    p = add_command(subparsers, "demo", "run the framework end to end on an object set (MJX, CPU)",
+                    _HELP)
     p.add_argument(
         "--out", default="vtcm_demo", metavar="DIR", help="output folder (default vtcm_demo)"
     )
@@ -70,10 +71,11 @@ def register(subparsers) -> None:
         type=int,
         default=0,
         metavar="K",
-        help="also run K random object orders at once (default 0: off)",
+        help="also run K random object orders at once (default 0: off; not with --max-pushes "
+             "or --stop-std)",
     )
     p.add_argument("--sigma-points", type=int, default=100, help="C (default 100)")
-    p.add_argument("--surprise", default=None, metavar="FORM",
+    p.add_argument("--surprise", default=None,
                    choices=("mahalanobis", "bayesian", "nll", "literal"),
                    help="surprise form (A20; default: the documented sweep's choice)")
     p.add_argument("--alpha", type=float, default=None,

@@ -118,7 +118,8 @@ def _collect(items) -> list[str]:
         else:
             raise InputError(f"{it}: no such file or folder")
     if not paths:
-        raise InputError("no .h5 logs found in " + ", ".join(items))
+        raise InputError("no .h5 logs found in " + ", ".join(items)
+                         + " (a folder's subfolders are not searched: name them too)")
     return paths
 
 

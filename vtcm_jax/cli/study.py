@@ -48,9 +48,9 @@ def register(subparsers) -> None:
     p.add_argument("--out", default="vtcm_study", metavar="DIR",
                    help="output folder (default vtcm_study)")
     p.add_argument("--predictability", default=None, metavar="S,...",
-                   help="std of ln density across a set (default 0,0.33,0.67,1)")
+                   help="std of ln density across a set, each in [0, 3] (default 0,0.33,0.67,1)")
     p.add_argument("--force-noise", default=None, metavar="N,...",
-                   help="force noise, N (default 0.1,0.5,1,2)")
+                   help="force noise, N, each in [0.001, 20] (default 0.1,0.5,1,2)")
     p.add_argument("--seeds", type=int, default=5, help="sets per cell (default 5)")
     p.add_argument("--orders", type=int, default=3, help="visiting orders per set (default 3)")
     p.add_argument("--objects", type=int, default=15, help="objects per set (default 15)")
