@@ -85,9 +85,9 @@ def run(args) -> int:
     kw = dict(outlier_ratio=args.outlier_ratio, pose=args.pose,
               table={"auto": "auto", "on": True, "off": False}[args.table])
 
-    if not 0.0 < args.outlier_ratio < 1.0:  # the library's check names its keyword, not the flag
-        raise InputError(f"--outlier-ratio: must be in (0, 1), got {args.outlier_ratio:g}")
-    shape.check_options(args.outlier_ratio, args.pose, kw["table"])  # fail before loading
+    shape.check_options(args.outlier_ratio, args.pose, kw["table"],  # fail before loading
+                        names={"outlier_ratio": "--outlier-ratio", "pose": "--pose",
+                               "table": "--table"})
     if args.file is not None:
         pts = _load(args.file)
         d = shape.fit_to_dict(shape.fit_superquadric(pts, **kw))

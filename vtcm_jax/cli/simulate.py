@@ -13,6 +13,7 @@ from vtcm_jax.cli.common import add_command
 from vtcm_jax.errors import InputError, check_seed
 from vtcm_jax.io.files import check_output_dir
 from vtcm_jax.io.logs import read_settings, write_interaction
+from vtcm_jax.pipelines.reestimate import settings_diff
 from vtcm_jax.sim import robots, rollout, sensors
 from vtcm_jax.sim.dataset import run_pushes, sample_pushes
 from vtcm_jax.sim.rollout import spec_key
@@ -182,14 +183,7 @@ def _logged(pushes, path, settings: str) -> set:
 def _changed(theirs: str, ours: str) -> str:
     """What differs between two settings documents (JSON text), e.g. ``seed 0 -> 1``."""
     try:
-        a, b = json.loads(theirs), json.loads(ours)
+        a = json.loads(theirs)
     except (TypeError, ValueError):
-        return "or by another program"
-    if not isinstance(a, dict):
-        return "or by another program"
-    short = lambda v: (r if len(r := repr(v)) <= 40 else r[:37] + "...")
-    keys = sorted(set(a) | set(b), key=lambda k: (k not in a or k not in b, k))  # changed first
-    diff = [f"{k} {short(a.get(k))} -> {short(b.get(k))}" for k in keys if a.get(k) != b.get(k)]
-    if not diff:
-        return "or by another program"
-    return ", ".join(diff[:3]) + (f" and {len(diff) - 3} more" if len(diff) > 3 else "")
+        a = None
+    return settings_diff(a, json.loads(ours)) if isinstance(a, dict) else "or by another program"

@@ -155,7 +155,8 @@ def _flat(d, prefix=""):
 def settings_diff(old: dict, new: dict) -> str:
     """A short text of what differs, e.g. ``seed 0 -> 1, sigma_points 100 -> 32``."""
     a, b = _flat(old), _flat(new)
-    diffs = [f"{k} {a.get(k, '(none)')} -> {b.get(k, '(none)')}" for k in sorted(set(a) | set(b))
+    keys = sorted(set(a) | set(b), key=lambda k: (k not in a or k not in b, k))  # changed first
+    diffs = [f"{k} {a.get(k, '(none)')} -> {b.get(k, '(none)')}" for k in keys
              if a.get(k) != b.get(k)]
     text = ", ".join(diffs[:4]) + (f" and {len(diffs) - 4} more" if len(diffs) > 4 else "")
     return text if len(text) < 300 else text[:297] + "..."

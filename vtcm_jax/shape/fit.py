@@ -167,16 +167,18 @@ def _fit_rounds(points, mask, w0, table_z, tol, opts: Options, *, round_iters: i
 
 
 # ----------------------------------------------------------------------------- public API
-def check_options(outlier_ratio, pose, table):
+def check_options(outlier_ratio, pose, table, *, names=None):
     """Validate the fit's main options (raises :class:`InputError`); returns ``(w0, table
-    mode)`` with the mode "on", "off" or "auto"."""
+    mode)`` with the mode "on", "off" or "auto". ``names``: what the messages call each option
+    (e.g. a CLI's ``{"outlier_ratio": "--outlier-ratio"}``; default the keyword)."""
+    n = {"outlier_ratio": "outlier_ratio", "pose": "pose", "table": "table", **(names or {})}
     w0 = float(outlier_ratio)
     if not (0.0 < w0 < 1.0) or not np.isfinite(w0):
-        raise InputError(f"outlier_ratio: must be in (0, 1), got {outlier_ratio!r}")
+        raise InputError(f"{n['outlier_ratio']}: must be in (0, 1), got {outlier_ratio!r}")
     if pose not in ("yaw", "6dof"):
-        raise InputError(f"pose: must be 'yaw' or '6dof', got {pose!r}")
+        raise InputError(f"{n['pose']}: must be 'yaw' or '6dof', got {pose!r}")
     if table not in (True, False, "auto"):
-        raise InputError(f"table: must be True, False or 'auto', got {table!r}")
+        raise InputError(f"{n['table']}: must be True, False or 'auto', got {table!r}")
     return w0, {True: "on", False: "off", "auto": "auto"}[table]
 
 
