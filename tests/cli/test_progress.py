@@ -44,3 +44,19 @@ def test_log_file_gets_whole_lines_at_most_every_interval(monkeypatch):
 def test_terminal_gets_the_live_bar(monkeypatch):
     text = _run(_Terminal(), monkeypatch, n=2000)
     assert "\r" in text and "100%" in text
+
+
+def test_log_file_gets_one_final_line_and_the_stages(monkeypatch):
+    # the last update is written (past the interval); closing a little later adds no second
+    # 100 % line with a new time, and a stage shown as the bar's postfix is a line of its own
+    monkeypatch.setattr(common, "LOG_INTERVAL_S", 0.02)
+    stream = io.StringIO()
+    monkeypatch.setattr(sys, "stderr", stream)
+    with common.progress_bar(total=3, desc="push", unit="obj") as bar:
+        bar.set_postfix_str("compiling")
+        time.sleep(0.05)
+        bar.update(3)
+        time.sleep(1.1)  # the elapsed time shown would change
+    lines = stream.getvalue().splitlines()
+    assert [ln.split("|")[0] for ln in lines] == ["push:   0%", "push:   0%", "push: 100%"], lines
+    assert "compiling" in lines[1] and "3/3" in lines[2]

@@ -27,7 +27,7 @@ class _Lines:
 
     def write(self, s: str) -> int:
         text = s.replace("\r", "").rstrip()
-        if text and text != self._last:  # closing a bar refreshes its last state once more
+        if text and text != self._last:
             self._stream.write(text + "\n")
             self._last = text
         return len(s)
@@ -44,8 +44,16 @@ def progress_bar(iterable=None, **kw):
     from tqdm import tqdm
 
     stream = sys.stderr
-    if not (hasattr(stream, "isatty") and stream.isatty()):
-        kw = {"mininterval": LOG_INTERVAL_S, "maxinterval": LOG_INTERVAL_S, "ncols": 100,
-              **kw}
-        stream = _Lines(stream)
-    return tqdm(iterable, file=stream, **kw)
+    if hasattr(stream, "isatty") and stream.isatty():
+        return tqdm(iterable, file=stream, **kw)
+
+    class LogBar(tqdm):
+        def close(self):
+            # closing redraws the last state with a new time: in a log that is the line above
+            # again, unless updates came since it was written
+            if getattr(self, "last_print_n", None) == self.n:
+                self.leave = False
+            super().close()
+
+    kw = {"mininterval": LOG_INTERVAL_S, "maxinterval": LOG_INTERVAL_S, "ncols": 120, **kw}
+    return LogBar(iterable, file=_Lines(stream), **kw)

@@ -229,7 +229,8 @@ def _single_push(args, specs, k_filter, params, alpha, loop_kw, say, t0):
     with progress_bar(total=n, desc="look, fit, push (MJX)", unit="obj") as bar:
         prep = X.prepare(specs, seed=args.seed, sigma_force=args.force_noise,
                          perception=args.perception, force_sensor=args.force_sensor,
-                         push_choice=args.push_choice, progress=bar.update)
+                         push_choice=args.push_choice, progress=bar.update,
+                         status=bar.set_postfix_str)
     say(f"scene done in {time.time() - t0:.0f} s")
     gt = np.asarray(prep.data.gt_mass, np.float64)
     opts = loop_kw["options"]

@@ -151,12 +151,15 @@ class Seen(NamedTuple):
 
 
 def look(specs, *, seed: int = 0, n_points: int = 2048, sigma_depth: float = 0.001,
-         perception: str = "realistic") -> Seen:
+         perception: str = "realistic", status=None) -> Seen:
     """Three initial views of every object at a seeded random yaw at the table centre, made into
-    PC_0 and fitted (one batched EMS call); ``perception`` as in :func:`prepare`. The random
-    streams are :func:`prepare`'s, so a push after :func:`look` sees the same scene."""
+    PC_0 and fitted (one batched EMS call); ``perception`` and ``status`` as in
+    :func:`prepare`. The random streams are :func:`prepare`'s, so a push after :func:`look`
+    sees the same scene."""
     if perception not in PERCEPTION:
         raise ValueError(f"unknown perception {perception!r}")
+    say = status or (lambda text: None)
+    say("initial views")
     k_cloud = jax.random.split(jax.random.PRNGKey(seed), 3)[0]
     rng = np.random.default_rng(seed)
     pose0s = [np.array([0.0, 0.0, rng.uniform(-np.pi, np.pi)]) for _ in specs]
@@ -166,6 +169,7 @@ def look(specs, *, seed: int = 0, n_points: int = 2048, sigma_depth: float = 0.0
     else:
         clouds = _initial_clouds(specs, pose0s, k_cloud, n_points, sigma_depth)
     pts, mask = pad_clouds(clouds, capacity=capacity(n_points))
+    say("superquadric fits (EMS)")
     fits = fit_superquadrics(pts, mask, table=True)  # every scene object rests on the table
     fit_pose = np.stack([np.asarray(fits.translation)[:, 0], np.asarray(fits.translation)[:, 1],
                          np.asarray(fits.yaw)], 1).astype(np.float32)
@@ -177,8 +181,10 @@ def look(specs, *, seed: int = 0, n_points: int = 2048, sigma_depth: float = 0.0
 def prepare(specs, *, seed: int = 0, n_points: int = 2048, sigma_force: float = 0.0,
             sigma_depth: float = 0.001, perception: str = "realistic",
             force_sensor: str = "ft300", push_choice: str = "stable",
-            progress=None, offline_obs: bool = False) -> Prepared:
+            progress=None, status=None, offline_obs: bool = False) -> Prepared:
     """Look at, fit and push every object in the MJX scene; return the loop's inputs.
+    ``progress(n)`` is called as pushes finish (n of them) and ``status(text)`` (e.g. a progress
+    bar's postfix) at each stage, so that the minutes before the first push ends are not silent.
     ``offline_obs``: also the observations with the offline tare (``Prepared.offline_obs``;
     the FT 300-S sensor only), for figures of estimates made after the push.
 
@@ -206,7 +212,7 @@ def prepare(specs, *, seed: int = 0, n_points: int = 2048, sigma_force: float = 
     if force_sensor not in FORCE_SENSORS:
         raise ValueError(f"unknown force sensor {force_sensor!r}")
     seen = look(specs, seed=seed, n_points=n_points, sigma_depth=sigma_depth,
-                perception=perception)
+                perception=perception, status=status)
     _, k_push, k_sim = jax.random.split(jax.random.PRNGKey(seed), 3)
     betas, fit_pose = seen.beta, seen.fit_pose
     keys = jax.vmap(lambda i: jax.random.fold_in(k_push, i))(jnp.arange(len(specs)))
@@ -224,7 +230,8 @@ def prepare(specs, *, seed: int = 0, n_points: int = 2048, sigma_force: float = 
     for p, inter in dataset.run_pushes(specs, pushes, key=k_sim, duration=PUSH_S,
                                        sigma_force=sigma_force,
                                        sigma_depth=sigma_depth, batch=min(32, len(specs)),
-                                       progress=progress, force_sensor=sensor):
+                                       progress=progress, status=status,
+                                       force_sensor=sensor):
         records[p.obj] = inter
     models = models_from_logs(records, betas, fit_pose, seen.cloud, seen.cloud_mask)
     obss = jax.tree.map(jnp.asarray, F.observations_from_logs(records))
