@@ -1,5 +1,7 @@
 """Shared benchmark harness: times compilation and execution apart, blocks until ready, records the
-device, versions and date, and writes JSON next to the scripts (benchmarks/results/).
+device, versions and date, and writes JSON to the folder named by ``BENCH_RESULTS``, else to
+``$XDG_DATA_HOME/vtcm_jax/bench/DATE-TIME`` (outside the tree); with ``BENCH_UPDATE_TABLES=1`` to
+the committed ``benchmarks/results/``.
 
 Usage inside a script::
 

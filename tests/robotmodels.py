@@ -19,4 +19,4 @@ def have_models() -> bool:
 
 needs_models = pytest.mark.skipif(
     not have_models(),
-    reason="robosuite's robot models are absent (pip install 'vtcm-jax[robots]')")
+    reason="robosuite's robot models are absent (pip install robosuite)")

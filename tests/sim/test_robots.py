@@ -30,7 +30,7 @@ def test_missing_models_message(monkeypatch, tmp_path, capsys):
     real = importlib.util.find_spec
     monkeypatch.setattr(importlib.util, "find_spec",
                         lambda name, *a, **k: None if name == "robosuite" else real(name, *a, **k))
-    with pytest.raises(InputError, match=r"vtcm-jax\[robots\]") as e:
+    with pytest.raises(InputError, match=r"pip install robosuite") as e:
         robots.asset_dir()
     assert "\n" not in str(e.value) and "robosuite" in str(e.value)
     spec = tmp_path / "spec.json"
@@ -38,7 +38,7 @@ def test_missing_models_message(monkeypatch, tmp_path, capsys):
     rc = main(["simulate", "--robot", "ur5e-panda", "--objects", str(spec),
                "--out", str(tmp_path / "out")])
     err = capsys.readouterr().err.strip()
-    assert rc == 2 and "vtcm-jax[robots]" in err and len(err.splitlines()) == 1
+    assert rc == 2 and "pip install robosuite" in err and len(err.splitlines()) == 1
 
 
 @pytest.fixture(scope="module")

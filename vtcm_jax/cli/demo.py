@@ -62,7 +62,8 @@ def register(subparsers) -> None:
     p.add_argument(
         "--out", default="vtcm_demo", metavar="DIR", help="output folder (default vtcm_demo)"
     )
-    p.add_argument("--objects", default="paper30", metavar="paper30|household|SPEC.json")
+    p.add_argument("--objects", default="paper30", metavar="paper30|household|SPEC.json",
+                   help="object set: a built-in one or a JSON spec (below; default paper30)")
     p.add_argument(
         "--seed", type=int, default=0, help="seed of poses, pushes and noise (default 0)"
     )
@@ -74,12 +75,15 @@ def register(subparsers) -> None:
         help="also run K random object orders at once (default 0: off; not with --max-pushes "
              "or --stop-std)",
     )
-    p.add_argument("--sigma-points", type=int, default=100, help="C (default 100)")
+    p.add_argument("--sigma-points", type=int, default=100,
+                   help="C, the Monte-Carlo sigma points of the dual filter (default 100)")
     p.add_argument("--surprise", default=None,
                    choices=("mahalanobis", "bayesian", "nll", "literal"),
                    help="surprise form (A20; default: the documented sweep's choice)")
     p.add_argument("--alpha", type=float, default=None,
-                   help="surprise threshold (default: the documented sweep's choice)")
+                   help="surprise threshold, in the form's units: Mahalanobis "
+                        "dimensionless, NLL and Bayesian nats, literal kg^4 (default 0.5, the "
+                        "documented sweep's choice)")
     p.add_argument("--cm-gp", default="calibrated",
                    choices=tuple(cmgp.MODELS),
                    help="CM-GP model: calibrated (mass in kg, the flat prior as the GP's prior, "

@@ -47,7 +47,8 @@ Output (--out, JSON, written atomically after each chunk):
    "errors": {id: message}}
 An id is the log's path relative to the common folder of the inputs, without .h5 (a/x-0 and
 b/x-0 stay apart); two files with one id are reported. Each log's random numbers come from its
-id and --seed, so a result does not depend on the other files or on --chunk.
+file name (without .h5) and --seed, so a result does not depend on the other files, on --chunk
+or on how the command line names its folder (a/x-0 and b/x-0 get the same numbers).
 Rerunning with the same --out resumes: finished ids are skipped. A resume with other settings
 (--prior, --seed, --sigma-points, ...) is refused unless --force, which discards the old results.
 Every log is checked (schema and physics: friction > 0, |direction| = 1, >= 1 step, dt > 0,
@@ -62,7 +63,9 @@ def register(subparsers) -> None:
     """Add the ``vtcm estimate`` parser to ``sub`` (argparse subparsers) with ``func = run``."""
     p = add_command(subparsers, "estimate", "batch re-estimation of logged interactions", _HELP)
     p.add_argument("logs", nargs="+", metavar="LOG_OR_DIR", help=".h5 files or folders of them")
-    p.add_argument("--prior", default="flat", metavar="flat|cm|FILE")
+    p.add_argument("--prior", default="flat", metavar="flat|cm|FILE",
+                   help="mass prior: flat (N(0.5, 0.25^2) kg, default), cm (the CM-GP of --gp) "
+                        "or a priors JSON file (above)")
     p.add_argument(
         "--gp",
         default=os.path.join("vtcm_demo", "cmgp.json"),
@@ -75,7 +78,8 @@ def register(subparsers) -> None:
         default=None,
         help="interactions per batched call (default 32 on CPU, 1024 on GPU)",
     )
-    p.add_argument("--sigma-points", type=int, default=100, help="C (default 100)")
+    p.add_argument("--sigma-points", type=int, default=100,
+                   help="C, the Monte-Carlo sigma points of the dual filter (default 100)")
     p.add_argument("--seed", type=int, default=0, help="seed (integer >= 0, default 0)")
     p.add_argument("--force", action="store_true",
                    help="discard the results in --out if they were made with other settings")

@@ -51,7 +51,7 @@ logged joints) removes them before the segmentation. --engine mjx
 (default): one batched MJX program, controller and images on the device
 (vtcm_jax.sim.robot_mjx; the first batch compiles, minutes on a CPU); --engine mujoco: CPU
 MuJoCo, one push at a time (nothing to compile, vtcm_jax.sim.robots). Needs the robot models of
-robosuite: pip install 'vtcm-jax[robots]'.
+robosuite: pip install robosuite (the robots extra, pip install '.[robots]' in a clone).
 
 Logs are written one by one as they are made (atomically: an interrupted run leaves no partial
 file). Run the same command again to resume: logs already in DIR that were made with the same
@@ -71,7 +71,8 @@ def register(subparsers) -> None:
     p.add_argument("--pushes", type=int, default=1, metavar="K",
                    help="pushes per object (default 1)")
     p.add_argument("--duration", type=float, default=5.0,
-                   help="push duration, s: a multiple of the 0.1 s control step (default 5)")
+                   help="push duration, s: a multiple of the 0.1 s control step in [0.1, 60] "
+                        "(default 5)")
     p.add_argument("--batch", type=int, default=32, help="pushes per MJX batch (default 32)")
     p.add_argument("--force-noise", type=float, default=0.0, metavar="N",
                    help="std of extra white force noise on top of the sensor model, N per "

@@ -55,11 +55,13 @@ def register(subparsers) -> None:
     p.add_argument("--orders", type=int, default=3, help="visiting orders per set (default 3)")
     p.add_argument("--objects", type=int, default=15, help="objects per set (default 15)")
     p.add_argument("--steps", type=int, default=50, help="push steps of 0.1 s (default 50)")
-    p.add_argument("--sigma-points", type=int, default=100, help="C (default 100)")
+    p.add_argument("--sigma-points", type=int, default=100,
+                   help="C, the Monte-Carlo sigma points of the dual filter (default 100)")
     p.add_argument("--surprise", choices=("mahalanobis", "literal", "nll", "bayesian"),
                    default=None,
                    help="surprise form (default: the library's, vtcm_jax.loop.surprise)")
-    p.add_argument("--alpha", type=float, default=None, help="surprise threshold")
+    p.add_argument("--alpha", type=float, default=None,
+                   help="surprise threshold, in the form's units (as vtcm demo; default 0.5)")
     p.add_argument("--literal", action="store_true",
                    help="the paper's literal settings (vtcm_jax.pipelines.study.LITERAL): joint "
                         "vision + touch weights, plain 1/C draws, contact_gain 0, the printed "

@@ -69,7 +69,7 @@ class RobotResult(NamedTuple):
 
 def make_group(specs: list[ObjectSpec]) -> rollout.SimGroup:
     """The robot scenes of ``specs`` as one group (module docstring); needs the robot models
-    (``pip install 'vtcm-jax[robots]'``)."""
+    (``pip install robosuite``, the ``robots`` extra)."""
     robots.asset_dir()
     g = rollout.make_group(specs, build=lambda s: robots.scene_spec(s, variant="mjx").compile(),
                            render_build=lambda s: robots.scene_spec(s).compile())

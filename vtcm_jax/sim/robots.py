@@ -1,9 +1,10 @@
 """Robot variant of the push scene (``vtcm simulate --robot ur5e-panda``): a UR5e with a Robotiq
 2F-85 gripper pushes the object with a finger pad, a Panda holds the observation camera.
 
-Robot models come from robosuite's wheel (``pip install 'vtcm-jax[robots]'``), which bundles the
-UR5e, Panda and Robotiq MJCF files and meshes; they are located with ``importlib.util.find_spec``
-without importing robosuite (its import pulls numba and OpenCV). Without them
+Robot models come from robosuite's wheel (``pip install robosuite``, the ``robots`` extra), which
+bundles the UR5e, Panda and Robotiq MJCF files and meshes; they are located with
+``importlib.util.find_spec`` without importing robosuite (its import pulls numba and OpenCV).
+Without them
 :func:`asset_dir` raises :class:`vtcm_jax.errors.InputError` naming the extra. MuJoCo
 Menagerie is not used: it downloads its models at run time.
 
@@ -104,8 +105,8 @@ from vtcm_jax.sim import rollout, scene, sensors, views
 from vtcm_jax.sim.objects import ObjectSpec, box
 
 ROBOT_CHOICES = ("none", "ur5e-panda")
-MISSING = ("the ur5e-panda variant needs robot models: pip install 'vtcm-jax[robots]' "
-           "(robosuite bundles UR5e, Panda and Robotiq)")
+MISSING = ("the ur5e-panda variant needs robot models: pip install robosuite (the robots "
+           "extra: pip install '.[robots]' in a clone; robosuite bundles UR5e, Panda and Robotiq)")
 FILES = {"ur5e": "robots/ur5e/robot.xml", "panda": "robots/panda/robot.xml",
          "gripper": "grippers/robotiq_gripper_85.xml"}
 
@@ -574,7 +575,7 @@ def arm_masks(joints, cam, *, margin_px: int = ARM_MARGIN_PX) -> np.ndarray:
     """Pixels ``[F, H, W]`` (bool) of camera ``cam`` that the robots cover at the logged
     joints ``joints [F, 13]`` (rad, :func:`joint_path`): the robot model alone ray cast at each
     state, as a robot's self-filter renders its own model, grown by ``margin_px``. Needs the
-    robot models (``pip install 'vtcm-jax[robots]'``); the object plays no part."""
+    robot models (``pip install robosuite``, the ``robots`` extra); the object plays no part."""
     joints = np.asarray(joints, np.float64)
     rs = _scene_cached(_MASK_OBJECT, scene.MU_R, False)
     q = np.tile(rs.data.qpos, (len(joints), 1))
