@@ -7,6 +7,8 @@ exit code 2. Inside jitted code nothing raises: masks and sentinels are used ins
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -59,3 +61,20 @@ def check_seed(seed, flag: str = "--seed") -> int:
     if not ok or not 0 <= int(seed) <= MAX_SEED:
         raise InputError(f"{flag}: must be an integer in [0, {MAX_SEED}], got {seed!r}")
     return int(seed)
+
+
+MAX_SIGMA_POINTS = 10_000
+"""The most Monte-Carlo sigma points a command takes (100 times the paper's C = 100): a filter
+step holds C x 4,098 innovations, which beyond this no longer fits memory or int32 indices."""
+MAX_FORCE_NOISE = 30.0
+"""N, the most extra force noise per reading: the largest sliding force an object spec may ask
+for (:data:`vtcm_jax.sim.objects.FORCE_MAX`); more buries every push."""
+
+
+def check_range(flag: str, value, lo: float, hi: float, unit: str = ""):
+    """Refuse a non-finite ``value`` or one outside ``[lo, hi]`` with one line naming ``flag``
+    (``unit`` for the message). Returns ``value``."""
+    u = f" {unit}" if unit else ""
+    if not (math.isfinite(value) and lo <= value <= hi):
+        raise InputError(f"{flag}: must be in [{lo:g}, {hi:g}]{u}, got {value:g}")
+    return value

@@ -149,7 +149,7 @@ LOG_CASES = [
     ("nan-cloud", _set("initial_views/cloud", np.nan, (0, 0)), "/initial_views/cloud contains"),
     ("friction-negative", _attr("object", "friction", -0.3), "/object.friction must be > 0"),
     ("friction-zero", _attr("object", "friction", 0.0), "/object.friction must be > 0"),
-    ("mu_r-negative", _attr("object", "mu_r", -0.1), "/object.mu_r must be >= 0"),
+    ("mu_r-negative", _attr("object", "mu_r", -0.1), "/object.mu_r = -0.1 is outside [0, 3]"),
     ("direction-zero", _set("push/direction", [0.0, 0.0]), "/push/direction must be a unit"),
     ("direction-long", _set("push/direction", [2.0, 0.0]), "|d| = 2"),
     ("zero-steps", _h5(_zero_steps), "at least one step"),
@@ -519,6 +519,46 @@ ARG_CASES = [
         "estimate", p[1][0], "--prior", _write(t / "pr.json", '{"X": [[1, 1, 30, 30, 30]], '
                                                '"y": [0.3]}'), "--out", str(t / "r.json")], 2,
      "is the dataset in millimetres?", "r.json"),
+    # implausible values: refused before any work, one line each, never a traceback
+    ("estimate-prior-huge", lambda t, p: [
+        "estimate", p[1][0], "--prior", _write(t / "pr.json", '{"mass_mean": 1e308, '
+                                               '"mass_std": 1e308}'), "--out", str(t / "r.json")],
+     2, "mass_mean = 1e+308 kg is outside [0.001, 100] kg", "r.json"),
+    ("estimate-prior-nanograms", lambda t, p: [
+        "estimate", p[1][0], "--prior", _write(t / "pr.json", '{"mass_mean": 1e-12, '
+                                               '"mass_std": 1e-13}'), "--out", str(t / "r.json")],
+     2, "mass_mean = 1e-12 kg is outside", "r.json"),
+    ("estimate-prior-gp-eps", lambda t, p: [
+        "estimate", p[1][0], "--prior", _write(t / "pr.json", '{"X": [[-5, 1e9, 0.03, 0.03, '
+                                               '0.03]], "y": [0.3]}'), "--out", str(t / "r.json")],
+     2, "X's exponents (columns 1-2) must be in [0.1, 2], got -5", "r.json"),
+    ("estimate-sigma-points-huge", lambda t, p: ["estimate", p[1][0], "--sigma-points",
+                                                 "100000000", "--out", str(t / "r.json")], 2,
+     "--sigma-points: must be in [8, 10000]", "r.json"),
+    ("demo-sigma-points-huge", lambda t, p: ["demo", "--objects", _spec(t), "--out",
+                                             str(t / "demo"), "--sigma-points", "100000000"], 2,
+     "--sigma-points: must be in [8, 10000]", "demo"),
+    ("demo-force-noise-inf", lambda t, p: ["demo", "--objects", _spec(t), "--out",
+                                           str(t / "demo"), "--force-noise", "inf"], 2,
+     "--force-noise: must be in [0, 30] N, got inf", "demo"),
+    ("demo-orders-huge", lambda t, p: ["demo", "--objects", _spec(t), "--out", str(t / "demo"),
+                                       "--orders", "1000000000"], 2,
+     "--orders: must be in [0, 1000]", "demo"),
+    ("demo-max-pushes-huge", lambda t, p: ["demo", "--objects", _spec(t), "--out",
+                                           str(t / "demo"), "--max-pushes", "1000000"], 2,
+     "--max-pushes: must be in [1, 100]", "demo"),
+    ("demo-alpha-negative", lambda t, p: ["demo", "--objects", _spec(t), "--out",
+                                          str(t / "demo"), "--alpha", "-1"], 2,
+     "--alpha: must be a finite number >= 0 for the mahalanobis surprise", "demo"),
+    ("simulate-force-noise-inf", lambda t, p: ["simulate", "--objects", _spec(t), "--out",
+                                               str(t / "sim"), "--force-noise", "inf"], 2,
+     "--force-noise: must be in [0, 30] N, got inf", "sim"),
+    ("simulate-depth-noise-inf", lambda t, p: ["simulate", "--objects", _spec(t), "--out",
+                                               str(t / "sim"), "--depth-noise", "inf"], 2,
+     "--depth-noise: must be in [0, 0.1] m, got inf", "sim"),
+    ("simulate-hidden-name", lambda t, p: ["simulate", "--objects", _spec(t, name=".b"), "--out",
+                                           str(t / "sim")], 2,
+     "objects[0].name: missing or not a simple name", "sim"),
     ("estimate-prior-string-mean", lambda t, p: [
         "estimate", p[1][0], "--prior", _write(t / "pr.json", '{"mass_mean": "0.5", '
                                                '"mass_std": 0.1}'), "--out", str(t / "r.json")],
@@ -661,3 +701,35 @@ def test_device_out_of_memory_is_one_line_and_other_runtime_errors_propagate(poo
     monkeypatch.setattr(est_cli, "reestimate", other)
     with pytest.raises(RuntimeError, match="not a memory error"):
         main(["estimate", paths[0], *FAST])
+
+
+def test_sigterm_ends_the_console_script_as_an_interrupt(monkeypatch, capsys):
+    """SIGTERM unwinds like Ctrl-C (clean-ups run), one line and exit code 143."""
+    import importlib
+    import signal
+    import sys
+    import time
+
+    from vtcm_jax.cli import fit_shape
+
+    cli_main = importlib.import_module("vtcm_jax.cli.main")
+
+    cleaned = []
+
+    def run(args):
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(5)  # the handler raises inside this sleep
+        finally:
+            cleaned.append(True)
+        return 0
+
+    old = signal.getsignal(signal.SIGTERM)
+    monkeypatch.setattr(fit_shape, "run", run)
+    monkeypatch.setattr(sys, "argv", ["vtcm", "fit-shape", "x.npy"])
+    try:
+        rc = cli_main.main(None, compile_cache=False)
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    assert rc == 143 and cleaned == [True]
+    assert capsys.readouterr().err == "vtcm: terminated\n"

@@ -173,6 +173,13 @@ def test_schema_table_drives_the_docstring():
     (dict(dt=-0.1), "/push.dt must be > 0"),
     (dict(mass=-1.0), "/object.mass must be > 0"),
     (dict(robot="kuka"), "/.robot must be one of"),
+    # plausible physical ranges (a unit error would otherwise give a silent prior-like result)
+    (dict(friction=1e9), "/object.friction = 1e[+]09 is above 3"),
+    (dict(speed=25.0), "/push.speed = 25 m/s is above 2 m/s"),
+    (dict(dt=10.0), "/push.dt = 10 s is above 1 s"),
+    (dict(dt=0.2), "/steps/time is 0.1 s apart, but /push.dt is 0.2 s"),
+    (dict(images=np.full((7, 64, 64), 3.0, np.float32)), "/steps/images = 3 is outside"),
+    (dict(images=np.full((7, 64, 64), -0.5, np.float32)), "/steps/images = -0.5 is outside"),
 ])
 def test_write_refuses_an_invalid_record(tmp_path, change, msg):
     with pytest.raises(InputError, match=msg):

@@ -91,6 +91,8 @@ def _spec(**obj):
     (dict(mass=-0.1), "objects[1].mass: must be > 0"),
     (dict(mass="heavy"), "objects[1].mass: not a number"),
     (dict(friction=0), "objects[1].friction: must be > 0"),
+    (dict(friction=5), "objects[1].friction: 5 is above 3"),
+    (dict(name=".hidden"), "objects[1].name: missing or not a simple name"),
     (dict(shape={"type": "torus"}), "objects[1].shape.type: unknown type 'torus'"),
     (dict(shape={"type": "box", "half_extents": [0.1, 0.1]}),
      "objects[1].shape.half_extents: expected a list of 3 numbers"),

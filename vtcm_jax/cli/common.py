@@ -3,13 +3,30 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
+
+from vtcm_jax.errors import InputError
 
 
 def add_command(subparsers, name: str, help: str, description: str) -> argparse.ArgumentParser:
     """A subcommand parser ``vtcm NAME`` whose ``--help`` prints ``description`` as written."""
     return subparsers.add_parser(name, help=help, description=description,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
+
+
+MAX_ORDERS = 1000  # vtcm demo --orders: each order is a whole vmapped loop
+MAX_PUSHES = 100  # vtcm demo --max-pushes: 100 pushes of 5 s are over 8 min of robot time
+MAX_DEPTH_NOISE = 0.1  # m, vtcm simulate --depth-noise: the observation camera sees 22 cm
+
+
+def check_alpha(alpha: float, form: str) -> float:
+    """A surprise threshold: finite, and >= 0 for the forms whose surprise is never negative
+    (all but the NLL, which has a log-variance term)."""
+    if not math.isfinite(alpha) or (alpha < 0 and form != "nll"):
+        raise InputError(f"--alpha: must be a finite number >= 0 for the {form} surprise, got "
+                         f"{alpha:g}")
+    return alpha
 
 
 LOG_INTERVAL_S = 30.0

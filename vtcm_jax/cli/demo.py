@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import os
 import sys
 import time
@@ -14,8 +13,8 @@ from tqdm import tqdm
 
 from vtcm_jax import cmgp
 from vtcm_jax import filter as F
-from vtcm_jax.cli.common import add_command, progress_bar
-from vtcm_jax.errors import InputError, check_seed
+from vtcm_jax.cli.common import MAX_ORDERS, MAX_PUSHES, add_command, check_alpha, progress_bar
+from vtcm_jax.errors import MAX_FORCE_NOISE, MAX_SIGMA_POINTS, InputError, check_range, check_seed
 from vtcm_jax.io.files import check_output_dir, write_json_atomic
 from vtcm_jax.io.priors import save_gp_dataset
 from vtcm_jax.loop import surprise as S
@@ -127,16 +126,12 @@ def run(args) -> int:
     """Run ``vtcm demo`` with parsed ``args``; returns the exit code."""
 
     check_seed(args.seed)  # before any folder is made
-    if args.orders < 0:
-        raise InputError("--orders: must be >= 0")
-    if args.sigma_points < 8:
-        raise InputError("--sigma-points: must be >= 8")
-    if args.alpha is not None and not math.isfinite(args.alpha):
-        raise InputError(f"--alpha: must be a finite number, got {args.alpha}")
-    if not args.force_noise >= 0:
-        raise InputError("--force-noise: must be >= 0")
-    if args.max_pushes < 1:
-        raise InputError("--max-pushes: must be >= 1")
+    check_range("--orders", args.orders, 0, MAX_ORDERS)
+    check_range("--sigma-points", args.sigma_points, 8, MAX_SIGMA_POINTS)
+    if args.alpha is not None:
+        check_alpha(args.alpha, args.surprise or S.FORM)
+    check_range("--force-noise", args.force_noise, 0, MAX_FORCE_NOISE, "N")
+    check_range("--max-pushes", args.max_pushes, 1, MAX_PUSHES)
     if args.stop_std is not None and not 0 < args.stop_std < 1:
         raise InputError(f"--stop-std: must be a fraction in (0, 1), got {args.stop_std}")
     sequential = args.max_pushes > 1 or args.stop_std is not None

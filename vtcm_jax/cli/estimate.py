@@ -12,7 +12,7 @@ from tqdm import tqdm
 
 from vtcm_jax import filter as F
 from vtcm_jax.cli.common import add_command, progress_bar
-from vtcm_jax.errors import InputError, check_seed
+from vtcm_jax.errors import MAX_SIGMA_POINTS, InputError, check_range, check_seed
 from vtcm_jax.io.files import check_output_file
 from vtcm_jax.io.priors import load_prior
 from vtcm_jax.pipelines.reestimate import LOG_SUFFIXES, reestimate
@@ -132,8 +132,7 @@ def run(args) -> int:
     check_seed(args.seed)
     if args.chunk is not None and args.chunk < 1:
         raise InputError("--chunk: must be >= 1")
-    if args.sigma_points < 8:
-        raise InputError("--sigma-points: must be >= 8")
+    check_range("--sigma-points", args.sigma_points, 8, MAX_SIGMA_POINTS)
     check_output_file(args.out, "--out")
     paths = _collect(args.logs)
 

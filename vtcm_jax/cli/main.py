@@ -3,7 +3,7 @@
 Bad input never ends in a traceback: :class:`vtcm_jax.errors.InputError` (and argparse's own
 usage errors) print one line ``vtcm: error: ...`` on stderr and exit with code 2. Exit codes:
 0 success, 1 a batch in which some files failed (each named on stderr) or an I/O failure while
-writing, 2 bad arguments or input, 130 interrupted.
+writing, 2 bad arguments or input, 130 interrupted (Ctrl-C), 143 terminated (SIGTERM).
 
 The console script (``main()`` without arguments) also turns on JAX's persistent compilation
 cache (:mod:`vtcm_jax.util.compile_cache`), and every call keeps MuJoCo MJX's "Failed to import
@@ -21,7 +21,9 @@ import importlib.abc
 import importlib.machinery
 import io
 import re
+import signal
 import sys
+import threading
 
 from vtcm_jax.errors import InputError
 from vtcm_jax.util import compile_cache as cache
@@ -112,6 +114,15 @@ def silence_mjx_warp() -> None:
         sys.meta_path.insert(0, _QuietWarpFinder())
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the program is so that it unwinds as after Ctrl-C: shared-memory
+    slabs removed, reader processes stopped, no partial output."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated
+
+
 def main(argv: list[str] | None = None, *, compile_cache: bool | None = None) -> int:
     """Run the ``vtcm`` command line on ``argv`` (default ``sys.argv[1:]``); returns the exit
     code. ``compile_cache`` (default: on when ``argv`` is None, i.e. for the console script and
@@ -125,6 +136,8 @@ def main(argv: list[str] | None = None, *, compile_cache: bool | None = None) ->
     avoid_cpu_wedge()
     if compile_cache if compile_cache is not None else argv is None:
         cache.enable()
+    if argv is None and threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _on_sigterm)  # the console script only, not a library
     try:
         return int(args.func(args) or 0)
     except InputError as e:
@@ -134,9 +147,10 @@ def main(argv: list[str] | None = None, *, compile_cache: bool | None = None) ->
         where = f"{e.filename}: " if getattr(e, "filename", None) else ""
         sys.stderr.write(f"vtcm: error: {where}{e.strerror or e}\n")
         return 1
-    except KeyboardInterrupt:
-        sys.stderr.write("vtcm: interrupted\n")
-        return 130
+    except KeyboardInterrupt as e:
+        term = isinstance(e, Terminated)
+        sys.stderr.write("vtcm: terminated\n" if term else "vtcm: interrupted\n")
+        return 143 if term else 130
     except RuntimeError as e:  # jax.errors.JaxRuntimeError: the device ran out of memory
         if "RESOURCE_EXHAUSTED" not in str(e):
             raise

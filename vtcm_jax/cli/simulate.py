@@ -7,8 +7,8 @@ import os
 
 import jax
 
-from vtcm_jax.cli.common import add_command, progress_bar
-from vtcm_jax.errors import InputError, check_seed
+from vtcm_jax.cli.common import MAX_DEPTH_NOISE, add_command, progress_bar
+from vtcm_jax.errors import MAX_FORCE_NOISE, InputError, check_range, check_seed
 from vtcm_jax.io.files import check_output_dir
 from vtcm_jax.io.logs import read_settings, write_interaction
 from vtcm_jax.pipelines.reestimate import settings_diff
@@ -110,9 +110,8 @@ def run(args) -> int:
     if not rollout.DT <= args.duration <= 60 or abs(steps - round(steps)) > 1e-6:
         raise InputError(f"--duration: must be a multiple of the {rollout.DT:g} s control step "
                          f"in [{rollout.DT:g}, 60] s, got {args.duration:g}")
-    for flag, v in (("--force-noise", args.force_noise), ("--depth-noise", args.depth_noise)):
-        if not v >= 0:
-            raise InputError(f"{flag}: must be >= 0")
+    check_range("--force-noise", args.force_noise, 0, MAX_FORCE_NOISE, "N")
+    check_range("--depth-noise", args.depth_noise, 0, MAX_DEPTH_NOISE, "m")
     check_output_dir(args.out, "--out")
 
     robot = getattr(args, "robot", "none")

@@ -3,11 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import math
 import os
 
-from vtcm_jax.cli.common import progress_bar
-from vtcm_jax.errors import InputError, check_seed
+from vtcm_jax.cli.common import check_alpha, progress_bar
+from vtcm_jax.errors import MAX_SIGMA_POINTS, InputError, check_range, check_seed
 from vtcm_jax.io.files import check_output_dir
 
 _HELP = """\
@@ -84,8 +83,9 @@ def run(args) -> int:
                         ("--sigma-points", args.sigma_points, 8)):
         if v < lo:
             raise InputError(f"{flag}: must be >= {lo}")
-    if args.alpha is not None and not math.isfinite(args.alpha):
-        raise InputError("--alpha: must be a finite number")
+    check_range("--sigma-points", args.sigma_points, 8, MAX_SIGMA_POINTS)
+    if args.alpha is not None:
+        check_alpha(args.alpha, args.surprise or "mahalanobis")
     check_output_dir(args.out, "--out")
     import time
 

@@ -64,6 +64,14 @@ ROBOTS = ("none", "ur5e-panda")
 ROBOT_JOINTS = 13  # ur5e-panda: the UR5e's 6 joints, then the Panda's 7
 UNIT_TOLERANCE = 1e-3  # | |direction| - 1 | allowed
 MAX_FORCE = 1e4  # N; a reading beyond it is a unit error or a diverged sensor
+# Plausible ranges, beyond which a value is a unit error rather than a push: friction
+# coefficients of everyday materials stay below about 1.5 (rubber on dry wood, Engineering
+# ToolBox tables), so 3 leaves room; a pushing robot moves under 2 m/s (the UR5e's tool speed
+# limit is 1 m/s); readings come at least once a second.
+MAX_FRICTION = 3.0
+MAX_SPEED = 2.0  # m/s
+MAX_DT = 1.0  # s
+TIME_TOLERANCE = 0.05  # relative: the time stamps' median spacing must match dt within it
 
 
 class Field(NamedTuple):
@@ -76,7 +84,8 @@ class Field(NamedTuple):
     unit: str
     doc: str
     check: str = ""  # "", ">0", ">=0", "unit" (norm 1), "range:lo:hi" (lo <= v < hi),
-    #                  "choice" (one of `choices`), "maxabs:V" (|v| <= V)
+    #                  "choice" (one of `choices`), "maxabs:V" (|v| <= V), "in:lo:hi"
+    #                  (lo < v <= hi, a plausible physical range), "closed:lo:hi" (lo <= v <= hi)
     nan: bool = False  # NaN allowed (masked or unknown); infinities never are
     required: bool = True  # False: files without it read as `default`
     default: Any = None
@@ -111,8 +120,10 @@ FIELDS = (
     F("name", "/object.name", None, "str", "", "object name"),
     F("mass", "/object.mass", None, "f8", "kg", "ground-truth mass (NaN: unknown)", ">0",
       nan=True),
-    F("friction", "/object.friction", None, "f8", "", "table-object friction", ">0"),
-    F("mu_r", "/object.mu_r", None, "f8", "", "finger-object friction", ">=0"),
+    F("friction", "/object.friction", None, "f8", "", "table-object friction",
+      f"in:0:{MAX_FRICTION:g}"),
+    F("mu_r", "/object.mu_r", None, "f8", "", "finger-object friction",
+      f"closed:0:{MAX_FRICTION:g}"),
     F("beta", "/object/beta", (5,), "f4", "-, -, m, m, m",
       "ground-truth superquadric (eps1, eps2, ax, ay, az)", nan=True),
     F("poses", "/object/poses", ("T+1", 3), "f4", "m, m, rad",
@@ -127,9 +138,9 @@ FIELDS = (
     F("cloud", "/initial_views/cloud", ("N", 3), "f4", "m",
       "world point cloud of the object: fused oracle views, or the segmented realistic views "
       "with their outliers (N may be 0)"),
-    F("speed", "/push.speed", None, "f8", "m/s", "pusher speed", ">0"),
+    F("speed", "/push.speed", None, "f8", "m/s", "pusher speed", f"in:0:{MAX_SPEED:g}"),
     F("duration", "/push.duration", None, "f8", "s", "push duration", ">0"),
-    F("dt", "/push.dt", None, "f8", "s", "control and reading period", ">0"),
+    F("dt", "/push.dt", None, "f8", "s", "control and reading period", f"in:0:{MAX_DT:g}"),
     F("pusher_radius", "/push.pusher_radius", None, "f8", "m",
       "finger pad radius; its front is the contact", "range:0:0.1", required=False,
       default=DEFAULT_PUSHER_RADIUS),
@@ -141,7 +152,7 @@ FIELDS = (
     F("direction", "/push/direction", (2,), "f4", "", "unit push direction (world)", "unit"),
     F("images", "/steps/images", ("T", "OH", "OW"), "f4", "",
       "observation image k+1: encoded depth in [0, 1], background 0 (A15); NaN frame: masked",
-      nan=True, gzip=True),
+      "closed:0:1", nan=True, gzip=True),
     F("forces", "/steps/forces", ("T", 2), "f4", "N",
       "force reading of the pusher on the object during step k (world; untared when "
       "approach_forces is not empty); NaN reading: masked", f"maxabs:{MAX_FORCE:g}", nan=True),
@@ -328,16 +339,26 @@ def _check(f: Field, v, file: str, env: dict):
         raise InputError(f"{where} must be > 0, got {first(fin <= 0):g}")
     if c == ">=0" and (fin < 0).any():
         raise InputError(f"{where} must be >= 0, got {first(fin < 0):g}")
-    if c.startswith("range:"):
+    unit = f" {f.unit}" if f.unit else ""
+    if c.startswith(("range:", "closed:")):
         lo, hi = (float(x) for x in c.split(":")[1:])
-        bad = (fin < lo) | (fin >= hi)
+        closed = c.startswith("closed:")
+        bad = (fin < lo) | ((fin > hi) if closed else (fin >= hi))
         if bad.any():
-            raise InputError(f"{where} = {first(bad):g} {f.unit} is outside [{lo:g}, {hi:g})")
+            raise InputError(f"{where} = {first(bad):g}{unit} is outside [{lo:g}, {hi:g}"
+                             + ("]" if closed else ")"))
     if c.startswith("maxabs:"):
         lim = float(c.split(":")[1])
         if fin.size and np.abs(fin).max() > lim:
             raise InputError(f"{where} reaches {np.abs(fin).max():.3g} {f.unit} in magnitude, "
                              f"beyond {lim:g} {f.unit} (a unit error or a diverged sensor)")
+    if c.startswith("in:"):
+        lo, hi = (float(x) for x in c.split(":")[1:])
+        if (fin <= lo).any():
+            raise InputError(f"{where} must be > {lo:g}, got {first(fin <= lo):g}")
+        if (fin > hi).any():
+            raise InputError(f"{where} = {first(fin > hi):g}{unit} is above {hi:g}{unit}, the "
+                             "most a push can plausibly have (a unit error?)")
     if c == "unit":
         n = float(np.linalg.norm(a))
         if not abs(n - 1.0) <= UNIT_TOLERANCE:
@@ -423,6 +444,14 @@ def _cross_checks(inter: Interaction, file: str) -> None:
                          f"{ROBOT_JOINTS} for ur5e-panda (the UR5e's 6, then the Panda's 7)")
     if inter.robot == "none" and rj.size:
         raise InputError(f"{file}: /steps/robot_joints is not empty, but /.robot is none")
+    t = np.asarray(inter.time, np.float64)
+    if t.size >= 2:
+        gap = np.diff(t)
+        if not (gap > 0).all():
+            raise InputError(f"{file}: /steps/time must increase from step to step")
+        if abs(np.median(gap) - inter.dt) > TIME_TOLERANCE * inter.dt:
+            raise InputError(f"{file}: /steps/time is {np.median(gap):.4g} s apart, but /push.dt "
+                             f"is {inter.dt:.4g} s")
     if np.isnan(np.asarray(inter.forces)).any(axis=1).all():
         raise InputError(f"{file}: /steps/forces: every reading is NaN (mass is unobservable)")
 
@@ -529,7 +558,9 @@ def read_settings(path: str) -> str:
 def _with_file(path: str, fn):
     """``fn(open h5py.File, path)``, with h5py's errors turned into InputErrors naming ``path``."""
     if not os.path.isfile(path):
-        raise InputError(f"{path}: no such file")
+        raise InputError(f"{path}: " + ("is a folder" if os.path.isdir(path) else
+                                        "not a regular file" if os.path.exists(path) else
+                                        "no such file"))
     try:
         if not h5py.is_hdf5(path):
             raise InputError(f"{path}: not an HDF5 file")

@@ -14,7 +14,7 @@ import numpy as np
 
 from vtcm_jax import cmgp
 from vtcm_jax.errors import InputError
-from vtcm_jax.geometry.superquadric import canonical
+from vtcm_jax.geometry.superquadric import EPS_MAX, EPS_MIN, canonical
 from vtcm_jax.io.files import write_json_atomic
 from vtcm_jax.util.padding import capacity
 
@@ -71,6 +71,19 @@ def save_gp_dataset(path: str, X, y, *, extra: dict | None = None) -> None:
     write_json_atomic(path, doc)
 
 
+MASS_RANGE = (0.001, 100.0)
+"""kg, the masses a prior may give: from a gram (the object specs' least) to what a tabletop
+pusher could move (100 kg needs 300 N at friction 0.3); beyond it the file is in other units."""
+
+
+def _check_mass(path: str, what: str, v) -> None:
+    lo, hi = MASS_RANGE
+    bad = (np.asarray(v) < lo) | (np.asarray(v) > hi)
+    if bad.any():
+        raise InputError(f"--prior: {path}: {what} = {float(np.asarray(v)[bad].flat[0]):g} kg is "
+                         f"outside [{lo:g}, {hi:g}] kg (is it in grams?)")
+
+
 def load_prior(spec: str, *, default_gp: str) -> Prior:
     """``flat``, ``cm`` (the dataset at ``default_gp``), or a JSON file: either
     ``{"mass_mean": kg, "mass_std": kg}`` or a CM-GP dataset ``{"X": [...], "y": [...]}``, with
@@ -107,6 +120,8 @@ def load_prior(spec: str, *, default_gp: str) -> Prior:
             ) from None
         if not (np.isfinite(mean) and np.isfinite(std) and mean > 0 and std > 0):
             raise InputError(f"--prior: {path}: mass_mean and mass_std must be > 0")
+        _check_mass(path, "mass_mean", mean)
+        _check_mass(path, "mass_std", std)
         return Prior("fixed", mean, std**2, **src)
     if "X" in doc and "y" in doc:
         try:
@@ -127,6 +142,12 @@ def load_prior(spec: str, *, default_gp: str) -> Prior:
         if np.any(y <= 0):
             raise InputError(f"--prior: {path}: y (masses, kg) must be > 0, got "
                              f"{float(y[y <= 0][0]):g}")
+        _check_mass(path, "y", y)
+        eps = X[:, :2]
+        if np.any(eps < EPS_MIN) or np.any(eps > EPS_MAX):
+            raise InputError(f"--prior: {path}: X's exponents (columns 1-2) must be in "
+                             f"[{EPS_MIN:g}, {EPS_MAX:g}], got "
+                             f"{float(eps[(eps < EPS_MIN) | (eps > EPS_MAX)][0]):g}")
         if np.any(X[:, 2:] <= 0) or np.any(X[:, 2:] > 2.0):
             raise InputError(f"--prior: {path}: X's semi-axes (columns 3-5) must be in (0, 2] "
                              "m (is the dataset in millimetres?)")

@@ -510,8 +510,13 @@ def _exit_with_parent(parent: int, period: float = 0.5) -> None:
     """Worker initializer: end this reader process when its parent is gone (a killed ``vtcm
     estimate`` would otherwise leave its workers waiting on their task queue for ever: each
     holds both ends of the queue's pipe, so it never sees end-of-file)."""
+    import signal
     import threading
     import time
+
+    # Ctrl-C reaches the whole process group: the parent stops the work and the pool, and a
+    # worker that took it too would only print a traceback of its own
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
     def watch():
         while os.getppid() == parent:

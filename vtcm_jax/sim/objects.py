@@ -27,8 +27,9 @@ Shape types (lengths in m; ``ax >= ay`` is not required, the spec is used as giv
   convex hull is used, re-centred at its centre of mass with its lowest point at ``-az``.
 
 Every error names the field: ``objects[3].mass: must be > 0``. Objects the scene cannot see or
-push are refused: semi-axes outside :data:`SIZE_RANGE`, a mass below :data:`MASS_MIN`, or a
-sliding force ``friction m g`` above :data:`FORCE_MAX`.
+push are refused: semi-axes outside :data:`SIZE_RANGE`, a mass below :data:`MASS_MIN`, a
+friction above :data:`vtcm_jax.io.logs.MAX_FRICTION`, or a sliding force ``friction m g`` above
+:data:`FORCE_MAX`.
 
 Ground-truth ``beta`` for non-superquadric shapes (used by the analytic push model and for
 evaluation): boxes get ``eps = 0.1`` (EPS_MIN, the nearest superquadric), cylinders
@@ -45,9 +46,10 @@ import re
 import numpy as np
 
 from vtcm_jax.errors import InputError
+from vtcm_jax.io.logs import MAX_FRICTION
 
 MU_TABLE = 0.3
-_NAME = re.compile(r"^[A-Za-z0-9_.\-]+$")
+_NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*$")  # no leading dot: a hidden log file
 KINDS = ("box", "cylinder", "ellipsoid", "superquadric", "prism", "mesh")
 
 
@@ -345,6 +347,9 @@ def _check_physical(spec: ObjectSpec, w: str):
         raise InputError(f"{w}.shape: semi-axes {np.round(ax, 4).tolist()} m are outside "
                          f"[{lo:g}, {hi:g}] m, what the scene's cameras can see (is the size "
                          "in metres?)")
+    if spec.friction > MAX_FRICTION:
+        raise InputError(f"{w}.friction: {spec.friction:g} is above {MAX_FRICTION:g}, more than "
+                         "any everyday material pair has")
     if spec.mass < MASS_MIN:
         raise InputError(f"{w}.mass: {spec.mass:g} kg is below {MASS_MIN:g} kg: its sliding "
                          "force would be under the force sensor's resolution")
@@ -386,7 +391,8 @@ def parse_spec(data, base_dir: str = ".") -> list[ObjectSpec]:
             reject_unknown(o["shape"], ("type", *shape_keys[o["shape"]["type"]]), f"{w}.shape.")
         name = o.get("name")
         if not isinstance(name, str) or not _NAME.match(name):
-            raise InputError(f"{w}.name: missing or not a simple name ([A-Za-z0-9_.-]+)")
+            raise InputError(f"{w}.name: missing or not a simple name ([A-Za-z0-9_.-]+, not "
+                             "starting with a dot)")
         if name in names:
             raise InputError(f"{w}.name: duplicate name {name!r}")
         names.add(name)
