@@ -4,6 +4,7 @@ stderr line)."""
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -70,6 +71,37 @@ def test_batch_survives_a_bad_file(clouds, tmp_path, capsys):
     assert cap.err.count("c_bad.txt") == 1 and "1 of 3 files failed" in cap.err
 
 
+def test_far_from_the_origin_fits_as_near_it(clouds, tmp_path, capsys):
+    """A cloud 1e5 m off in x and y fits as it does at the origin, alone and in a batch (float32
+    lost its shape: ax 0.0244 for 0.030 m, at 1e6 m "all points lie on a line"); one 1e6 m
+    above the table fits as the original does without the table prior (auto finds it off)."""
+    _, _, pts = clouds
+    p, off = pts[0].astype(np.float64), np.array([1e5, -1e5, 0.0])
+    np.save(tmp_path / "a_near.npy", p)
+    np.save(tmp_path / "b_far.npy", p + off)
+    np.save(tmp_path / "lifted.npy", p + [0.0, 0.0, 1e6])
+
+    def fit(*args):
+        assert main(["fit-shape", *args, "--json"]) == 0
+        return json.loads(capsys.readouterr().out)
+
+    def same(far, near, shift):
+        np.testing.assert_allclose(far["scale"], near["scale"], rtol=1e-3)
+        np.testing.assert_allclose(far["translation"], np.add(near["translation"], shift),
+                                   rtol=1e-6)
+        np.testing.assert_allclose(np.subtract(far["translation"], shift), near["translation"],
+                                   atol=1e-5)  # m: what rtol=1e-6 of 1e5 m cannot see
+        np.testing.assert_allclose([far["eps1"], far["eps2"]], [near["eps1"], near["eps2"]],
+                                   atol=1e-3)
+
+    near = fit(str(tmp_path / "a_near.npy"))
+    same(fit(str(tmp_path / "b_far.npy")), near, off)
+    batch = fit("--batch", str(tmp_path))
+    same(batch[1], batch[0], off)
+    same(fit(str(tmp_path / "lifted.npy")), fit(str(tmp_path / "a_near.npy"), "--table", "off"),
+         [0.0, 0.0, 1e6])
+
+
 def _write(path, arr):
     if isinstance(arr, str):
         path.write_text(arr)
@@ -79,7 +111,7 @@ def _write(path, arr):
 
 
 @pytest.mark.parametrize("case", ["missing", "empty", "few", "nan", "plane", "line", "text",
-                                  "ratio", "both", "neither", "nodir"])
+                                  "ratio", "both", "neither", "nodir", "folder", "fifo"])
 def test_bad_inputs_exit_2_with_one_line(case, tmp_path, capsys, clouds):
     d, _, _ = clouds
     rng = np.random.default_rng(0)
@@ -96,6 +128,8 @@ def test_bad_inputs_exit_2_with_one_line(case, tmp_path, capsys, clouds):
         "both": lambda: [str(d / "a.npy"), "--batch", str(d)],
         "neither": lambda: [],
         "nodir": lambda: ["--batch", str(tmp_path / "nodir")],
+        "folder": lambda: [str(d)],
+        "fifo": lambda: [os.mkfifo(tmp_path / "pipe.npy") or str(tmp_path / "pipe.npy")],
     }[case]()
     capsys.readouterr()
     assert main(["fit-shape", *args]) == 2
@@ -105,5 +139,6 @@ def test_bad_inputs_exit_2_with_one_line(case, tmp_path, capsys, clouds):
             "nan": "finite", "plane": "plane", "line": "line", "text": "t.ply",
             "ratio": "--outlier-ratio: must be in (0, 1)", "both": "exactly one",
             "neither": "exactly one",
-            "nodir": "not a directory"}[case]
+            "nodir": "not a directory", "folder": f"is a folder, not a cloud file; fit every "
+            f"cloud in it with --batch {d}", "fifo": "pipe.npy: not a regular file"}[case]
     assert want in err, err

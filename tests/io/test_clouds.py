@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 import trimesh
@@ -25,8 +27,121 @@ def test_load_npy_xyz_csv_ply(tmp_path, cloud):
     trimesh.PointCloud(cloud).export(tmp_path / "d.ply")
     for name in ("a.npy", "b.xyz", "c.csv", "d.ply"):
         got = pointcloud.load_cloud(str(tmp_path / name))
-        assert got.dtype == np.float32 and got.shape == cloud.shape, name
+        assert got.dtype == np.float64 and got.shape == cloud.shape, name
         np.testing.assert_allclose(got, cloud, atol=1e-6, err_msg=name)
+    # float64 kept: 1e5 m from the origin a float32 cloud would be quantised to 8 mm
+    np.save(tmp_path / "far.npy", cloud + 1e5)
+    np.testing.assert_allclose(pointcloud.load_cloud(str(tmp_path / "far.npy")) - 1e5, cloud,
+                               atol=1e-9)
+
+
+PCD_HEAD = ("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\nFIELDS {fields}\n"
+            "SIZE {size}\nTYPE {type}\nCOUNT {count}\nWIDTH {n}\nHEIGHT 1\n"
+            "VIEWPOINT 0 0 0 1 0 0 0\nPOINTS {n}\nDATA {data}\n")
+
+
+def _pcd_binary(path, cloud, n=None, data="binary"):
+    """A PCL-style binary PCD: x y z float32, a packed uint32 rgb, a 2-float normal-curvature
+    pair (COUNT 2) and PCL's padding field "_"."""
+    dt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("rgb", "<u4"), ("nc", "<f4", (2,)),
+                   ("_", "u1", (4,))])
+    rec = np.zeros(len(cloud), dt)
+    rec["x"], rec["y"], rec["z"] = cloud.T
+    rec["rgb"], rec["nc"] = 0xFF8000, 7.0
+    head = PCD_HEAD.format(fields="x y z rgb normal_curvature _", size="4 4 4 4 4 1",
+                           type="F F F U F U", count="1 1 1 1 2 4", n=n or len(cloud), data=data)
+    path.write_bytes(head.encode() + rec.tobytes())
+    return str(path)
+
+
+def test_load_pcd_ascii_and_binary(tmp_path, cloud):
+    """PCD files written by hand (the PCL v0.7 layout) give the x, y, z columns they were made
+    from; other fields are skipped, NaN points (PCL's "no return") dropped with a warning."""
+    rows = np.c_[cloud[:, :1], np.arange(len(cloud)), cloud[:, 1:], np.full(len(cloud), 0.5)]
+    head = PCD_HEAD.format(fields="x intensity y z curvature", size="4 4 4 4 4", type="F U F F F",
+                           count="1 1 1 1 1", n=len(cloud), data="ascii")
+    body = "\n".join(" ".join(repr(float(v)) for v in r) for r in rows)
+    (tmp_path / "a.pcd").write_text(head + body + "\n")
+    np.testing.assert_allclose(pointcloud.load_cloud(str(tmp_path / "a.pcd")), cloud, rtol=1e-12)
+    nan = cloud.copy()
+    nan[[3, 50]] = np.nan
+    with pytest.warns(UserWarning, match="dropped 2"):
+        got = pointcloud.load_cloud(_pcd_binary(tmp_path / "b.pcd", nan))
+    want = np.delete(cloud, [3, 50], 0).astype(np.float32)
+    np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("case, match", [
+    ("truncated", "bytes of binary data, the header says 200 points"),
+    ("compressed", "binary_compressed PCD is not supported; save it as ascii or binary"),
+    ("short_ascii", "150 points, the header says 200"),
+    ("sizes", "FIELDS, SIZE, TYPE and COUNT do not match"),
+    ("no_z", "no scalar z field"),
+    ("width", "WIDTH is missing or not integers"),
+    ("no_data", "no DATA line"),
+])
+def test_bad_pcd(tmp_path, cloud, case, match):
+    path = tmp_path / "a.pcd"
+    if case in ("truncated", "compressed"):
+        _pcd_binary(path, cloud, data="binary_compressed" if case == "compressed" else "binary")
+        if case == "truncated":
+            path.write_bytes(path.read_bytes()[:-100])
+    else:
+        head = PCD_HEAD.format(fields="x y z", size="4 4 4", type="F F F", count="1 1 1",
+                               n=len(cloud), data="ascii")
+        head = {"sizes": head.replace("SIZE 4 4 4", "SIZE 4 4"),
+                "no_z": head.replace("FIELDS x y z", "FIELDS x y w"),
+                "width": head.replace(f"WIDTH {len(cloud)}", "WIDTH many"),
+                "no_data": head.replace("DATA ascii\n", "")}.get(case, head)
+        body = cloud[:150] if case == "short_ascii" else cloud
+        path.write_text(head + "\n".join(" ".join(map(str, r)) for r in body) + "\n")
+    with pytest.raises(InputError, match=match) as e:
+        pointcloud.load_cloud(str(path))
+    assert str(e.value).startswith(f"{path}: ") and "\n" not in str(e.value)
+
+
+def test_truncated_ply_is_refused(tmp_path, cloud):
+    """trimesh reads a cut ASCII PLY as the points it holds: the header's count is checked."""
+    head = "ply\nformat ascii 1.0\nelement vertex {n}\n" + "".join(
+        f"property float {c}\n" for c in "xyz") + "end_header\n"
+    body = "\n".join(" ".join(map(str, r)) for r in cloud[:20]) + "\n"
+    (tmp_path / "cut.ply").write_text(head.format(n=500) + body)
+    with pytest.raises(InputError, match="header says 500 vertices, the file holds 20") as e:
+        pointcloud.load_cloud(str(tmp_path / "cut.ply"))
+    assert "cut.ply" in str(e.value)
+    (tmp_path / "whole.ply").write_text(head.format(n=20) + body)  # the same rows, consistent
+    np.testing.assert_allclose(pointcloud.load_cloud(str(tmp_path / "whole.ply")), cloud[:20],
+                               atol=1e-6)
+
+
+@pytest.mark.parametrize("dtype", [bool, np.complex128, "U8", "O",
+                                   [("x", "f4"), ("y", "f4"), ("z", "f4")]])
+def test_npy_of_non_coordinates_is_refused(tmp_path, cloud, dtype):
+    """bool (read as 0/1), complex (imaginary part dropped), strings, objects and structured
+    arrays are not coordinates; integers are."""
+    a = (cloud > 0 if dtype is bool else cloud[:, 0] if isinstance(dtype, list)
+         else cloud).astype(dtype)
+    np.save(tmp_path / "a.npy", a, allow_pickle=True)
+    with pytest.raises(InputError) as e:
+        pointcloud.load_cloud(str(tmp_path / "a.npy"))
+    msg = str(e.value)
+    assert msg.startswith(f"{tmp_path / 'a.npy'}: ") and "\n" not in msg
+    assert "Python objects" in msg if dtype == "O" else f"dtype {np.dtype(dtype)}" in msg, msg
+    with pytest.raises(InputError, match="not coordinates"):
+        pointcloud.validate_cloud(cloud > 0)
+    mm = np.round(cloud * 1e3).astype(np.int16)  # integer millimetres: a cloud, wrong unit
+    np.save(tmp_path / "i.npy", mm)
+    with pytest.warns(UserWarning, match="look like mm"):
+        np.testing.assert_array_equal(pointcloud.load_cloud(str(tmp_path / "i.npy")), mm)
+
+
+def test_folder_and_fifo_are_named_as_such(tmp_path):
+    os.mkfifo(tmp_path / "pipe.npy")
+    with pytest.raises(InputError, match="pipe.npy: not a regular file"):
+        pointcloud.load_cloud(str(tmp_path / "pipe.npy"))
+    with pytest.raises(InputError, match="is a folder"):
+        pointcloud.load_cloud(str(tmp_path))
+    assert not pointcloud.is_cloud_file(str(tmp_path / "pipe.npy"))
 
 
 def test_load_mesh_samples_its_surface(tmp_path):

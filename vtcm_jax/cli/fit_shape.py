@@ -23,10 +23,10 @@ _HELP = """\
 Fit a superquadric to a point cloud by EMS (Liu et al. 2022).
 
 Input: a cloud file in metres, world frame (table plane z = 0, z up): .npy (N x 3), .xyz/.txt/
-.pts/.csv (first three columns; header lines start with #), or anything trimesh reads (.ply,
-.obj, .stl, ...): a point cloud as it is, a mesh as 2,000 points drawn on its surface. Rows with
-NaN/inf are dropped with a warning; fewer than 10 points, a flat or linear cloud, or a file that
-is not a point cloud is an error (exit 2).
+.pts/.csv (first three columns; header lines start with #), .pcd (PCL, ascii or binary: its x,
+y, z fields), or anything trimesh reads (.ply, .obj, .stl, ...): a point cloud as it is, a mesh
+as 2,000 points drawn on its surface. Rows with NaN/inf are dropped with a warning; fewer than 10
+points, a flat or linear cloud, or a file that is not a point cloud is an error (exit 2).
 
 Output fields: eps1, eps2 (exponents), scale [ax, ay, az] (semi-axes, m, canonical ax >= ay),
 rotation (3 x 3, row-major), translation [x, y, z] (centre, m), sigma2 (inlier noise variance,
@@ -89,6 +89,9 @@ def run(args) -> int:
                         names={"outlier_ratio": "--outlier-ratio", "pose": "--pose",
                                "table": "--table"})
     if args.file is not None:
+        if os.path.isdir(args.file):
+            raise InputError(f"{args.file}: is a folder, not a cloud file; fit every cloud in "
+                             f"it with --batch {args.file}")
         pts = _load(args.file)
         d = shape.fit_to_dict(shape.fit_superquadric(pts, **kw))
         print(json.dumps({"file": args.file, **d}) if args.json else _summary(args.file, d))
@@ -126,8 +129,9 @@ def _run_batch(folder: str, kw: dict, as_json: bool) -> int:
                           unit="cloud") as bar:
             for c0 in range(0, len(clouds), size):
                 part = clouds[c0:c0 + size]
+                # float64: the fit centres each cloud before its float32 programs
                 pts, mask = pointcloud.pad_clouds(part + [part[-1]] * (size - len(part)),
-                                                  capacity=cap)
+                                                  capacity=cap, dtype=np.float64)
                 fit = jax.tree.map(np.asarray, shape.fit_superquadrics(pts, mask, **kw))
                 fits += [jax.tree.map(lambda a, k=k: a[k], fit) for k in range(len(part))]
                 bar.update(len(part))

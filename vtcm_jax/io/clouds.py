@@ -22,16 +22,26 @@ CLOUD_SUFFIXES = (".npy", ".ply", ".xyz", ".txt", ".pts", ".csv", ".obj", ".stl"
 
 
 # ----------------------------------------------------------------------------- validation
-def validate_cloud(points, *, name: str = "points", min_points: int = MIN_POINTS) -> np.ndarray:
-    """Check a cloud and return it as float32 ``[N, 3]``.
+def validate_cloud(points, *, name: str = "points", min_points: int = MIN_POINTS,
+                   dtype=np.float32) -> np.ndarray:
+    """Check a cloud and return it as ``[N, 3]`` of ``dtype`` (float32; float64 keeps the
+    coordinates of a cloud far from the origin exact).
 
     Rows with NaN/inf are dropped with a warning when at least ``min_points`` valid rows remain.
-    Raises :class:`InputError` for a non-numeric or wrongly shaped array, an empty cloud, fewer
-    than ``min_points`` valid points, or points that all lie on a line or a plane (rank test on
-    the singular values of the centred cloud).
+    Raises :class:`InputError` for a non-numeric or wrongly shaped array (bool, complex, string
+    or structured dtypes are not coordinates), an empty cloud, fewer than ``min_points`` valid
+    points, or points that all lie on a line or a plane (rank test on the singular values of the
+    centred cloud).
     """
     try:
-        a = np.asarray(points, dtype=np.float64)
+        raw = np.asarray(points)
+    except (TypeError, ValueError) as e:
+        raise InputError(f"{name}: not a numeric array ({e})") from None
+    if raw.dtype.kind not in "iufO":  # object: tried below (numbers convert, others raise)
+        raise InputError(f"{name}: dtype {raw.dtype} is not coordinates (need an integer or "
+                         "float array)")
+    try:
+        a = raw.astype(np.float64)
     except (TypeError, ValueError) as e:
         raise InputError(f"{name}: not a numeric array ({e})") from None
     if a.ndim != 2 or a.shape[1] != 3:
@@ -58,34 +68,33 @@ def validate_cloud(points, *, name: str = "points", min_points: int = MIN_POINTS
         raise InputError(f"{name}: all points lie on a line")
     if rel[2] < 1e-6:
         raise InputError(f"{name}: all points lie on a plane")
-    return a.astype(np.float32)
+    return a.astype(dtype)
 
 
 # ----------------------------------------------------------------------------- loading
 def load_cloud(path: str) -> np.ndarray:
-    """Load a point cloud file as validated float32 ``[N, 3]`` (m).
+    """Load a point cloud file as validated float64 ``[N, 3]`` (m; float64 keeps a cloud far
+    from the origin exact until the fit centres it).
 
-    ``.npy`` (N x 3 array), ``.xyz``/``.txt``/``.pts``/``.csv`` (whitespace or comma separated,
-    first three columns), and anything :func:`trimesh.load` reads (``.ply``, ``.obj``, ``.stl``,
-    ...): a point cloud gives its points, a mesh :data:`MESH_SAMPLES` points drawn uniformly
-    on its surface (seeded: the same file gives the same cloud)."""
-    if not os.path.isfile(path):
+    ``.npy`` (N x 3 array of integers or floats), ``.xyz``/``.txt``/``.pts``/``.csv``
+    (whitespace or comma separated, first three columns), ``.pcd`` (PCL, ``DATA ascii`` or
+    ``binary``: its x, y, z fields), and anything :func:`trimesh.load` reads (``.ply``, ``.obj``,
+    ``.stl``, ...): a point cloud gives its points, a mesh :data:`MESH_SAMPLES` points drawn
+    uniformly on its surface (seeded: the same file gives the same cloud)."""
+    if os.path.isdir(path):
+        raise InputError(f"{path}: is a folder, not a point cloud file")
+    if not os.path.exists(path):
         raise InputError(f"{path}: no such file")
+    if not os.path.isfile(path):  # a FIFO or device: opening it could block or never end
+        raise InputError(f"{path}: not a regular file")
     ext = os.path.splitext(path)[1].lower()
     try:
         if ext == ".npy":
-            with open(path, "rb") as f:
-                magic = f.read(6)
-            if magic != b"\x93NUMPY":
-                raise InputError(f"{path}: not a NumPy .npy file (no NPY header; save the "
-                                 "cloud with numpy.save, or name a text file .xyz)")
-            try:
-                a = np.load(path, allow_pickle=False)
-            except ValueError:  # an object array: Python objects, not numbers
-                raise InputError(f"{path}: holds Python objects, not a numeric N x 3 "
-                                 "array") from None
+            a = _load_npy(path)
         elif ext in (".xyz", ".txt", ".pts", ".csv"):
             a = _load_text(path)
+        elif ext == ".pcd":
+            a = _load_pcd(path)
         else:
             a = _load_trimesh(path)
     except InputError:
@@ -95,7 +104,7 @@ def load_cloud(path: str) -> np.ndarray:
         raise InputError(msg) from None
     if a.ndim == 2 and a.shape[1] > 3 and ext != ".npy":
         a = a[:, :3]
-    pts = validate_cloud(a, name=path)
+    pts = validate_cloud(a, name=path, dtype=np.float64)
     msg = unit_warning(pts, name=path)
     if msg:
         warnings.warn(msg, stacklevel=2)
@@ -127,6 +136,105 @@ def unit_warning(points, *, name: str = "points") -> str | None:
             "(coordinates are read as metres)")
 
 
+def _load_npy(path: str) -> np.ndarray:
+    with open(path, "rb") as f:
+        magic = f.read(6)
+    if magic != b"\x93NUMPY":
+        raise InputError(f"{path}: not a NumPy .npy file (no NPY header; save the "
+                         "cloud with numpy.save, or name a text file .xyz)")
+    try:
+        a = np.load(path, allow_pickle=False)
+    except ValueError:  # an object array: Python objects, not numbers
+        raise InputError(f"{path}: holds Python objects, not a numeric N x 3 array") from None
+    if a.dtype.kind not in "iuf":  # bool, complex, strings, structured: not coordinates
+        raise InputError(f"{path}: dtype {a.dtype} is not coordinates (need an integer or "
+                         "float N x 3 array)")
+    return a
+
+
+_PCD_TYPES = {("F", 4), ("F", 8), *((k, n) for k in "IU" for n in (1, 2, 4, 8))}
+
+
+def _load_pcd(path: str) -> np.ndarray:
+    """The x, y, z fields of a PCD v0.7 file (PCL), ``DATA ascii`` or ``binary`` (little
+    endian, as PCL writes on x86 and ARM)."""
+    with open(path, "rb") as f:
+        raw = f.read()
+    head, pos = {}, 0
+    while "DATA" not in head:  # header lines up to and including DATA; the body follows
+        end = raw.find(b"\n", pos)
+        if end < 0:
+            raise InputError(f"{path}: PCD header has no DATA line")
+        line = raw[pos:end].decode("ascii", errors="replace").strip()
+        pos = end + 1
+        if line and not line.startswith("#"):
+            key, *vals = line.split()
+            head[key.upper()] = vals
+
+    def ints(key, default=None):
+        vals = head.get(key, default)
+        try:
+            out = [int(v) for v in vals]
+        except (TypeError, ValueError):
+            raise InputError(f"{path}: PCD header {key} is missing or not integers: "
+                             f"{' '.join(vals or [])!r}") from None
+        if any(v < 0 for v in out):
+            raise InputError(f"{path}: PCD header {key} is negative")
+        return out
+
+    fields = head.get("FIELDS", [])
+    sizes, counts = ints("SIZE"), ints("COUNT", ["1"] * len(fields))
+    types = [t.upper() for t in head.get("TYPE", [])]
+    if not fields or not len(fields) == len(sizes) == len(types) == len(counts):
+        raise InputError(f"{path}: PCD header FIELDS, SIZE, TYPE and COUNT do not match "
+                         f"({len(fields)}, {len(sizes)}, {len(types)}, {len(counts)} entries)")
+    bad = [f for f, t, n in zip(fields, types, sizes, strict=True) if (t, n) not in _PCD_TYPES]
+    if bad:
+        raise InputError(f"{path}: PCD field {bad[0]} has an unknown TYPE/SIZE")
+    missing = [c for c in "xyz" if c not in fields]
+    if missing or any(counts[fields.index(c)] != 1 for c in "xyz"):
+        raise InputError(f"{path}: PCD has no scalar {'/'.join(missing or 'xyz')} field "
+                         f"(FIELDS {' '.join(fields)})")
+
+    def one(key, default=None):
+        vals = ints(key, default)
+        if len(vals) != 1:
+            raise InputError(f"{path}: PCD header {key} has {len(vals)} values, need 1")
+        return vals[0]
+
+    width, height = one("WIDTH"), one("HEIGHT", ["1"])
+    n = one("POINTS", [str(width * height)])
+    if n != width * height:
+        raise InputError(f"{path}: PCD header POINTS {n} is not WIDTH x HEIGHT = "
+                         f"{width} x {height}")
+    data = " ".join(head["DATA"]).lower()
+    if data == "ascii":
+        cols = np.cumsum([0] + counts)  # a field's first value in a row
+        rows = raw[pos:].decode("ascii", errors="replace").split("\n")
+        rows = [r.split() for r in rows if r.strip()]
+        if len(rows) != n or any(len(r) != cols[-1] for r in rows):
+            got = {len(r) for r in rows} - {cols[-1]}
+            why = (f"a row has {got.pop()} values, the header {cols[-1]}" if got else
+                   f"{len(rows)} points, the header says {n}")
+            raise InputError(f"{path}: PCD data do not match the header ({why})")
+        idx = [cols[fields.index(c)] for c in "xyz"]
+        return np.asarray([[r[i] for i in idx] for r in rows], np.float64).reshape(-1, 3)
+    if data == "binary":
+        # unique names: PCL pads with fields named "_"
+        dt = np.dtype([(f"{i}_{f}", f"<{t.lower()}{s}", (c,) if c > 1 else ())
+                       for i, (f, t, s, c) in enumerate(zip(fields, types, sizes, counts,
+                                                            strict=True))])
+        if len(raw) - pos != n * dt.itemsize:
+            raise InputError(f"{path}: PCD has {len(raw) - pos} bytes of binary data, the header "
+                             f"says {n} points of {dt.itemsize} bytes ({n * dt.itemsize})")
+        rec = np.frombuffer(raw, dt, count=n, offset=pos)
+        return np.stack([rec[dt.names[fields.index(c)]].astype(np.float64) for c in "xyz"], 1)
+    if data == "binary_compressed":
+        raise InputError(f"{path}: binary_compressed PCD is not supported; save it as ascii "
+                         "or binary")
+    raise InputError(f"{path}: PCD DATA {data!r} is not ascii or binary")
+
+
 def _load_text(path: str) -> np.ndarray:
     with open(path, encoding="utf-8", errors="strict") as f:
         text = f.read()
@@ -151,13 +259,24 @@ def _load_text(path: str) -> np.ndarray:
 def _load_trimesh(path: str) -> np.ndarray:
     import trimesh  # 0.8 s of import: loaded only for mesh formats, not for .npy/.xyz clouds
 
-    try:
-        geom = trimesh.load(path)
+    ply = path.lower().endswith(".ply")
+    try:  # a PLY unprocessed: its vertices as the file lists them, to count them
+        geom = trimesh.load(path, process=not ply)
     except Exception as e:
-        raise InputError(f"{path}: not a point cloud or mesh trimesh can read "
-                         f"({type(e).__name__})") from None
+        why = f"{type(e).__name__}: {e}".splitlines()[0][:120]
+        raise InputError(f"{path}: not a point cloud or mesh trimesh can read ({why})") from None
     geoms = (list(geom.dump()) if hasattr(geom, "dump") else list(geom.geometry.values())) \
         if isinstance(geom, trimesh.Scene) else [geom]
+    if ply:
+        # trimesh reads a truncated ASCII PLY without complaint: the points it has
+        want = _ply_vertex_count(path)
+        got = sum(len(g.vertices) for g in geoms if hasattr(g, "vertices"))
+        if want is not None and got != want:
+            raise InputError(f"{path}: the PLY header says {want} vertices, the file holds "
+                             f"{got} (truncated?)")
+        for g in geoms:  # what trimesh.load does by default (merge duplicate vertices, ...)
+            if isinstance(g, trimesh.Trimesh):
+                g.process()
     meshes = [g for g in geoms if isinstance(g, trimesh.Trimesh) and len(g.faces)]
     if meshes:  # a surface: points on it, not its vertices (a box mesh has only 8)
         m = trimesh.util.concatenate(meshes)
@@ -168,6 +287,18 @@ def _load_trimesh(path: str) -> np.ndarray:
     if not verts:
         raise InputError(f"{path}: no points in the file ({type(geom).__name__})")
     return np.concatenate(verts).astype(np.float64)
+
+
+def _ply_vertex_count(path: str) -> int | None:
+    """N of a PLY header's ``element vertex N`` line; None without one."""
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+    head = head[:head.find(b"end_header")] if b"end_header" in head else head
+    for line in head.decode("ascii", errors="replace").splitlines():
+        parts = line.split()
+        if parts[:2] == ["element", "vertex"] and len(parts) == 3 and parts[2].isdigit():
+            return int(parts[2])
+    return None
 
 
 def is_cloud_file(path: str) -> bool:
@@ -242,21 +373,23 @@ def remove_table(points, *, threshold: float = 0.002, method: str = "height",
 
 
 # ----------------------------------------------------------------------------- padding
-def pad_clouds(clouds, capacity: int | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Stack clouds of different sizes into ``(points [B, C, 3], mask [B, C])``.
+def pad_clouds(clouds, capacity: int | None = None,
+               dtype=np.float32) -> tuple[np.ndarray, np.ndarray]:
+    """Stack clouds of different sizes into ``(points [B, C, 3] of dtype, mask [B, C])``.
 
     ``capacity`` defaults to :func:`vtcm_jax.util.padding.capacity` of the largest cloud (next
-    power of
-    two, >= 64), so that a new cloud size in the same bucket reuses the compiled fit.
+    power of two, >= 64), so that a new cloud size in the same bucket reuses the compiled fit.
+    ``dtype=np.float64`` keeps clouds far from the origin exact for
+    :func:`vtcm_jax.shape.fit_superquadrics`, which centres them before its float32 programs.
     """
-    clouds = [np.asarray(c, dtype=np.float32) for c in clouds]
+    clouds = [np.asarray(c, dtype=dtype) for c in clouds]
     if not clouds:
         raise InputError("pad_clouds: no clouds")
     n_max = max(c.shape[0] for c in clouds)
     cap = default_capacity(n_max) if capacity is None else int(capacity)
     if cap < n_max:
         raise InputError(f"pad_clouds: capacity {cap} < largest cloud ({n_max} points)")
-    pts = np.zeros((len(clouds), cap, 3), np.float32)
+    pts = np.zeros((len(clouds), cap, 3), dtype)
     mask = np.zeros((len(clouds), cap), bool)
     for i, c in enumerate(clouds):  # host-side copy per cloud
         pts[i, : c.shape[0]] = c

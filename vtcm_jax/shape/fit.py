@@ -256,7 +256,10 @@ def fit_superquadrics(points, mask=None, *, outlier_ratio: float = 0.1, pose: st
         CPU, where a round costs in proportion to its lanes; on an accelerator it costs about the
         same at any bucket, and each further bucket is one more round program to trace and
         compile, about 3 s each on an H100: benchmarks/README.md).
-    Returns a :class:`SuperquadricFit` whose leaves have a leading ``[B]`` axis.
+    Returns a :class:`SuperquadricFit` whose leaves have a leading ``[B]`` axis; its
+    ``translation`` is float64 (NumPy): each cloud is fitted about a reference point of its own
+    (:func:`_reference_points`), added back in float64, so a cloud far from the origin keeps
+    its shape and its centre's digits.
     """
     options = dict(options)
     round_iters = max(int(options.pop("round_iters", ROUND_ITERS)), 1)
@@ -271,15 +274,51 @@ def fit_superquadrics(points, mask=None, *, outlier_ratio: float = 0.1, pose: st
     pts, msk = _checked_batch(points, mask)
     if max_points is not None and int(max_points) < MIN_POINTS:
         raise InputError(f"max_points: must be >= {MIN_POINTS}, got {max_points!r}")
-    pts, msk = _pack(pts, msk)
-    return _fit_rounds(pts, msk, w0, table_z, tol, opts, round_iters=round_iters,
-                       max_points=None if max_points is None else int(max_points),
-                       polish_iters=polish_iters, compact=compact)[0]
+    ref = _reference_points(pts, msk, opts, float(table_z))
+    pts, msk = _pack(pts - ref[:, None], msk)
+    if not np.isfinite(pts).all():
+        i = int(np.argmax(~np.isfinite(pts).all((1, 2))))
+        raise InputError(f"points: cloud {i} spans more than float32 can hold")
+    fit = _fit_rounds(pts, msk, w0, table_z, tol, opts, round_iters=round_iters,
+                      max_points=None if max_points is None else int(max_points),
+                      polish_iters=polish_iters, compact=compact)[0]
+    return fit._replace(translation=np.asarray(fit.translation, np.float64) + ref)
+
+
+def _reference_points(pts, msk, opts: Options, table_z: float) -> np.ndarray:
+    """Per cloud, the point ``[B, 3]`` (m, float64) subtracted before the float32 fit and added
+    back to its translation: float32 keeps about 7 digits, so a 6 cm cloud 1e5 m from the origin
+    would lose its shape.
+
+    x, y: the cloud's mean. z: 0 where the table prior applies (it needs the table at its
+    height ``table_z``), else the cloud moved to lie one extent above the table, where the
+    in-program table test (``ems._init``) also finds it off the table (centred on the table it
+    could pass it).
+    """
+    m = msk[..., None]
+    n = msk.sum(1)[:, None]
+    ref = np.where(m, pts, 0.0).sum(1) / n
+    lo = np.where(m, pts, np.inf).min(1)
+    hi = np.where(m, pts, -np.inf).max(1)
+    if opts.pose == "yaw" and opts.table == "on":
+        on = np.ones(len(pts), bool)
+    elif opts.pose == "yaw" and opts.table == "auto":
+        # ems._init's table test, in float64: no more than 5 % of the points more than 10 % of
+        # the cloud's height below the table, the lowest within half its height of it
+        h = hi[:, 2] - lo[:, 2]
+        below = (msk & (pts[..., 2] < table_z - 0.1 * h[:, None])).sum(1) / n[:, 0]
+        on = (below <= 0.05) & (lo[:, 2] <= table_z + 0.5 * h)
+    else:
+        on = np.zeros(len(pts), bool)
+    ref[:, 2] = np.where(on, 0.0, lo[:, 2] - table_z - (hi - lo).max(1))
+    return ref
 
 
 def _checked_batch(points, mask):
+    """``points`` as float64 (a far-off cloud keeps its digits until it is centred) and its
+    mask, checked."""
     try:
-        pts = np.asarray(points, dtype=np.float32)
+        pts = np.asarray(points, dtype=np.float64)
     except (TypeError, ValueError) as e:
         raise InputError(f"points: not a numeric array ({e})") from None
     if pts.ndim != 3 or pts.shape[-1] != 3 or pts.shape[0] == 0:
@@ -316,7 +355,7 @@ def fit_superquadric(points, *, outlier_ratio: float = 0.1, **kwargs) -> Superqu
     """Fit one superquadric to one cloud ``points [N, 3]`` (m, world frame); see
     :func:`fit_superquadrics` for the options. Validates the cloud (:func:`vtcm_jax.io.clouds.
     validate_cloud`) and raises :class:`InputError` for a bad one."""
-    pts = validate_cloud(points, name="points")
+    pts = validate_cloud(points, name="points", dtype=np.float64)
     fit = fit_superquadrics(pts[None], None, outlier_ratio=outlier_ratio, **kwargs)
     return jax.tree.map(lambda a: a[0], fit)
 
