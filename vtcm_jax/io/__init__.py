@@ -41,7 +41,10 @@ from vtcm_jax.io.logs import CAMERA_FIELDS as CAMERA_FIELDS
 from vtcm_jax.io.logs import CAMERA_NAMES as CAMERA_NAMES
 from vtcm_jax.io.logs import DEFAULT_PUSHER_RADIUS as DEFAULT_PUSHER_RADIUS
 from vtcm_jax.io.logs import FIELDS as FIELDS
+from vtcm_jax.io.logs import MAX_DT as MAX_DT
 from vtcm_jax.io.logs import MAX_FORCE as MAX_FORCE
+from vtcm_jax.io.logs import MAX_FRICTION as MAX_FRICTION
+from vtcm_jax.io.logs import MAX_SPEED as MAX_SPEED
 from vtcm_jax.io.logs import PERCEPTION as PERCEPTION
 from vtcm_jax.io.logs import READABLE_VERSIONS as READABLE_VERSIONS
 from vtcm_jax.io.logs import RETREAT_GAP as RETREAT_GAP
@@ -49,6 +52,7 @@ from vtcm_jax.io.logs import ROBOT_JOINTS as ROBOT_JOINTS
 from vtcm_jax.io.logs import ROBOTS as ROBOTS
 from vtcm_jax.io.logs import SCHEMA_VERSION as SCHEMA_VERSION
 from vtcm_jax.io.logs import SIMULATORS as SIMULATORS
+from vtcm_jax.io.logs import TIME_TOLERANCE as TIME_TOLERANCE
 from vtcm_jax.io.logs import UNIT_TOLERANCE as UNIT_TOLERANCE
 from vtcm_jax.io.logs import CameraRecord as CameraRecord
 from vtcm_jax.io.logs import Field as Field
@@ -59,6 +63,7 @@ from vtcm_jax.io.logs import schema_table as schema_table
 from vtcm_jax.io.logs import validate_interaction as validate_interaction
 from vtcm_jax.io.logs import write_interaction as write_interaction
 from vtcm_jax.io.priors import FLAT as FLAT
+from vtcm_jax.io.priors import MASS_RANGE as MASS_RANGE
 from vtcm_jax.io.priors import Prior as Prior
 from vtcm_jax.io.priors import load_prior as load_prior
 from vtcm_jax.io.priors import save_gp_dataset as save_gp_dataset

@@ -291,9 +291,9 @@ def _reference_points(pts, msk, opts: Options, table_z: float) -> np.ndarray:
     would lose its shape.
 
     x, y: the cloud's mean. z: 0 where the table prior applies (it needs the table at its
-    height ``table_z``), else the cloud moved to lie one extent above the table, where the
-    in-program table test (``ems._init``) also finds it off the table (centred on the table it
-    could pass it).
+    height ``table_z``), else the cloud moved to lie one extent above the table, where the EMS
+    start's own table test (:mod:`vtcm_jax.shape.ems`) also finds it off the table (centred on
+    the table it could pass it).
     """
     m = msk[..., None]
     n = msk.sum(1)[:, None]
@@ -303,8 +303,9 @@ def _reference_points(pts, msk, opts: Options, table_z: float) -> np.ndarray:
     if opts.pose == "yaw" and opts.table == "on":
         on = np.ones(len(pts), bool)
     elif opts.pose == "yaw" and opts.table == "auto":
-        # ems._init's table test, in float64: no more than 5 % of the points more than 10 % of
-        # the cloud's height below the table, the lowest within half its height of it
+        # the EMS start's table test (vtcm_jax.shape.ems docstring), in float64: no more than
+        # 5 % of the points more than 10 % of the cloud's height below the table, the lowest
+        # within half its height of it
         h = hi[:, 2] - lo[:, 2]
         below = (msk & (pts[..., 2] < table_z - 0.1 * h[:, None])).sum(1) / n[:, 0]
         on = (below <= 0.05) & (lo[:, 2] <= table_z + 0.5 * h)
