@@ -409,6 +409,11 @@ def _spec(tmp_path, **change):
     return _write(tmp_path / "spec.json", json.dumps({"objects": [o], **top}))
 
 
+def _with_spec(command, out, *flags):
+    """argv builder: ``command`` on a one-object spec, ``--out`` tmp/``out``, then ``flags``."""
+    return lambda t, p: [command, "--objects", _spec(t), "--out", str(t / out), *flags]
+
+
 def _results_with(tmp_path, text):
     return _write(tmp_path / "old.json", text)
 
@@ -535,26 +540,19 @@ ARG_CASES = [
     ("estimate-sigma-points-huge", lambda t, p: ["estimate", p[1][0], "--sigma-points",
                                                  "100000000", "--out", str(t / "r.json")], 2,
      "--sigma-points: must be in [8, 10000]", "r.json"),
-    ("demo-sigma-points-huge", lambda t, p: ["demo", "--objects", _spec(t), "--out",
-                                             str(t / "demo"), "--sigma-points", "100000000"], 2,
+    ("demo-sigma-points-huge", _with_spec("demo", "demo", "--sigma-points", "100000000"), 2,
      "--sigma-points: must be in [8, 10000]", "demo"),
-    ("demo-force-noise-inf", lambda t, p: ["demo", "--objects", _spec(t), "--out",
-                                           str(t / "demo"), "--force-noise", "inf"], 2,
+    ("demo-force-noise-inf", _with_spec("demo", "demo", "--force-noise", "inf"), 2,
      "--force-noise: must be in [0, 30] N, got inf", "demo"),
-    ("demo-orders-huge", lambda t, p: ["demo", "--objects", _spec(t), "--out", str(t / "demo"),
-                                       "--orders", "1000000000"], 2,
+    ("demo-orders-huge", _with_spec("demo", "demo", "--orders", "1000000000"), 2,
      "--orders: must be in [0, 1000]", "demo"),
-    ("demo-max-pushes-huge", lambda t, p: ["demo", "--objects", _spec(t), "--out",
-                                           str(t / "demo"), "--max-pushes", "1000000"], 2,
+    ("demo-max-pushes-huge", _with_spec("demo", "demo", "--max-pushes", "1000000"), 2,
      "--max-pushes: must be in [1, 100]", "demo"),
-    ("demo-alpha-negative", lambda t, p: ["demo", "--objects", _spec(t), "--out",
-                                          str(t / "demo"), "--alpha", "-1"], 2,
+    ("demo-alpha-negative", _with_spec("demo", "demo", "--alpha", "-1"), 2,
      "--alpha: must be a finite number >= 0 for the mahalanobis surprise", "demo"),
-    ("simulate-force-noise-inf", lambda t, p: ["simulate", "--objects", _spec(t), "--out",
-                                               str(t / "sim"), "--force-noise", "inf"], 2,
+    ("simulate-force-noise-inf", _with_spec("simulate", "sim", "--force-noise", "inf"), 2,
      "--force-noise: must be in [0, 30] N, got inf", "sim"),
-    ("simulate-depth-noise-inf", lambda t, p: ["simulate", "--objects", _spec(t), "--out",
-                                               str(t / "sim"), "--depth-noise", "inf"], 2,
+    ("simulate-depth-noise-inf", _with_spec("simulate", "sim", "--depth-noise", "inf"), 2,
      "--depth-noise: must be in [0, 0.1] m, got inf", "sim"),
     ("simulate-hidden-name", lambda t, p: ["simulate", "--objects", _spec(t, name=".b"), "--out",
                                            str(t / "sim")], 2,
