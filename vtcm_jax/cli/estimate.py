@@ -51,9 +51,10 @@ file name (without .h5) and --seed, so a result does not depend on the other fil
 or on how the command line names its folder (a/x-0 and b/x-0 get the same numbers).
 Rerunning with the same --out resumes: finished ids are skipped. A resume with other settings
 (--prior, --seed, --sigma-points, ...) is refused unless --force, which discards the old results.
-Every log is checked (schema and physics: friction > 0, |direction| = 1, >= 1 step, dt > 0,
-finite values, masses > 0); a bad, truncated or diverging file gets one line on stderr and a
-record under "errors", and the batch goes on.
+Every log is checked (schema and physics: finite values, friction in (0, 3], pusher speed in
+(0, 2] m/s, dt in (0, 1] s and matching the time stamps, images in [0, 1], |direction| = 1,
+>= 1 step, masses > 0); a bad, truncated or diverging file gets one line on stderr and a record
+under "errors", and the batch goes on. A --prior FILE's masses must lie in [0.001, 100] kg.
 Exit code 0 if every file was estimated, 1 if some failed, 2 on bad arguments (checked, --out
 included, before any work).
 """
