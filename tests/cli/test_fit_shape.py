@@ -77,8 +77,11 @@ def test_far_from_the_origin_fits_as_near_it(clouds, tmp_path, capsys):
     above the table fits as the original does without the table prior (auto finds it off)."""
     _, _, pts = clouds
     p, off = pts[0].astype(np.float64), np.array([1e5, -1e5, 0.0])
+    # the batch has the shapes of test_batch_survives_a_bad_file's (its program is reused)
+    (tmp_path / "batch").mkdir()
+    np.save(tmp_path / "batch" / "a_near.npy", p)
+    np.save(tmp_path / "batch" / "b_far.npy", p + off)
     np.save(tmp_path / "a_near.npy", p)
-    np.save(tmp_path / "b_far.npy", p + off)
     np.save(tmp_path / "lifted.npy", p + [0.0, 0.0, 1e6])
 
     def fit(*args):
@@ -94,9 +97,7 @@ def test_far_from_the_origin_fits_as_near_it(clouds, tmp_path, capsys):
         np.testing.assert_allclose([far["eps1"], far["eps2"]], [near["eps1"], near["eps2"]],
                                    atol=1e-3)
 
-    near = fit(str(tmp_path / "a_near.npy"))
-    same(fit(str(tmp_path / "b_far.npy")), near, off)
-    batch = fit("--batch", str(tmp_path))
+    batch = fit("--batch", str(tmp_path / "batch"))
     same(batch[1], batch[0], off)
     same(fit(str(tmp_path / "lifted.npy")), fit(str(tmp_path / "a_near.npy"), "--table", "off"),
          [0.0, 0.0, 1e6])
