@@ -63,14 +63,6 @@ def check_seed(seed, flag: str = "--seed") -> int:
     return int(seed)
 
 
-MAX_SIGMA_POINTS = 10_000
-"""The most Monte-Carlo sigma points a command takes (100 times the paper's C = 100): a filter
-step holds C x 4,098 innovations, which beyond this no longer fits memory or int32 indices."""
-MAX_FORCE_NOISE = 30.0
-"""N, the most extra force noise per reading: the largest sliding force an object spec may ask
-for (:data:`vtcm_jax.sim.objects.FORCE_MAX`); more buries every push."""
-
-
 def check_range(flag: str, value, lo: float, hi: float, unit: str = ""):
     """Refuse a non-finite ``value`` or one outside ``[lo, hi]`` with one line naming ``flag``
     (``unit`` for the message). Returns ``value``."""

@@ -15,6 +15,8 @@ def add_command(subparsers, name: str, help: str, description: str) -> argparse.
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
 
 
+MAX_SIGMA_POINTS = 10_000  # a filter step holds C x 4,098 innovations: memory, int32 indices
+MAX_FORCE_NOISE = 30.0  # N: the largest sliding force a spec may ask for (sim.objects.FORCE_MAX)
 MAX_ORDERS = 1000  # vtcm demo --orders: each order is a whole vmapped loop
 MAX_PUSHES = 100  # vtcm demo --max-pushes: 100 pushes of 5 s are over 8 min of robot time
 MAX_DEPTH_NOISE = 0.1  # m, vtcm simulate --depth-noise: the observation camera sees 22 cm

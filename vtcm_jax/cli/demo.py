@@ -13,8 +13,16 @@ from tqdm import tqdm
 
 from vtcm_jax import cmgp
 from vtcm_jax import filter as F
-from vtcm_jax.cli.common import MAX_ORDERS, MAX_PUSHES, add_command, check_alpha, progress_bar
-from vtcm_jax.errors import MAX_FORCE_NOISE, MAX_SIGMA_POINTS, InputError, check_range, check_seed
+from vtcm_jax.cli.common import (
+    MAX_FORCE_NOISE,
+    MAX_ORDERS,
+    MAX_PUSHES,
+    MAX_SIGMA_POINTS,
+    add_command,
+    check_alpha,
+    progress_bar,
+)
+from vtcm_jax.errors import InputError, check_range, check_seed
 from vtcm_jax.io.files import check_output_dir, write_json_atomic
 from vtcm_jax.io.priors import save_gp_dataset
 from vtcm_jax.loop import surprise as S

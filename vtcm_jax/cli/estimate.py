@@ -11,8 +11,8 @@ import numpy as np
 from tqdm import tqdm
 
 from vtcm_jax import filter as F
-from vtcm_jax.cli.common import add_command, progress_bar
-from vtcm_jax.errors import MAX_SIGMA_POINTS, InputError, check_range, check_seed
+from vtcm_jax.cli.common import MAX_SIGMA_POINTS, add_command, progress_bar
+from vtcm_jax.errors import InputError, check_range, check_seed
 from vtcm_jax.io.files import check_output_file
 from vtcm_jax.io.priors import load_prior
 from vtcm_jax.pipelines.reestimate import LOG_SUFFIXES, reestimate

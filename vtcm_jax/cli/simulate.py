@@ -7,8 +7,8 @@ import os
 
 import jax
 
-from vtcm_jax.cli.common import MAX_DEPTH_NOISE, add_command, progress_bar
-from vtcm_jax.errors import MAX_FORCE_NOISE, InputError, check_range, check_seed
+from vtcm_jax.cli.common import MAX_DEPTH_NOISE, MAX_FORCE_NOISE, add_command, progress_bar
+from vtcm_jax.errors import InputError, check_range, check_seed
 from vtcm_jax.io.files import check_output_dir
 from vtcm_jax.io.logs import read_settings, write_interaction
 from vtcm_jax.pipelines.reestimate import settings_diff

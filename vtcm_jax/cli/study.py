@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 import os
 
-from vtcm_jax.cli.common import check_alpha, progress_bar
-from vtcm_jax.errors import MAX_SIGMA_POINTS, InputError, check_range, check_seed
+from vtcm_jax.cli.common import MAX_SIGMA_POINTS, check_alpha, progress_bar
+from vtcm_jax.errors import InputError, check_range, check_seed
 from vtcm_jax.io.files import check_output_dir
 
 _HELP = """\
@@ -79,8 +79,7 @@ def run(args) -> int:
     noise = (list(study.FORCE_NOISE) if args.force_noise is None
              else _floats("--force-noise", args.force_noise, 1e-3, 20.0))
     for flag, v, lo in (("--seeds", args.seeds, 2), ("--orders", args.orders, 1),
-                        ("--objects", args.objects, 3), ("--steps", args.steps, 2),
-                        ("--sigma-points", args.sigma_points, 8)):
+                        ("--objects", args.objects, 3), ("--steps", args.steps, 2)):
         if v < lo:
             raise InputError(f"{flag}: must be >= {lo}")
     check_range("--sigma-points", args.sigma_points, 8, MAX_SIGMA_POINTS)
