@@ -52,14 +52,17 @@ def test_batch_survives_a_bad_file(clouds, tmp_path, capsys):
         (tmp_path / name).write_bytes((d / name).read_bytes())
     (tmp_path / "c_bad.txt").write_text("not a cloud\n")
     (tmp_path / "notes.md").write_text("ignored: not a cloud suffix\n")
+    os.mkfifo(tmp_path / "d_pipe.npy")  # named like a cloud: reported, neither opened nor skipped
     assert main(["fit-shape", "--batch", str(tmp_path), "--json"]) == 1  # some files failed
     cap = capsys.readouterr()
     entries = json.loads(cap.out)
-    assert [e["file"].split("/")[-1] for e in entries] == ["a.npy", "b.xyz", "c_bad.txt"]
+    assert [e["file"].split("/")[-1] for e in entries] == ["a.npy", "b.xyz", "c_bad.txt",
+                                                           "d_pipe.npy"]
     _check_fit(entries[0], shapes[0])
     _check_fit(entries[1], shapes[1])
     assert "c_bad.txt" in entries[2]["error"] and "eps1" not in entries[2]
-    assert cap.err.count("vtcm: error:") == 1 and cap.err.count("c_bad.txt") == 1, cap.err
+    assert "d_pipe.npy: not a regular file" in entries[3]["error"]
+    assert cap.err.count("vtcm: error:") == 2 and cap.err.count("c_bad.txt") == 1, cap.err
     # stderr is not a terminal here (a log file): whole lines, the error on one of its own
     lines = cap.err.splitlines()
     assert "\r" not in cap.err and any(ln.startswith("vtcm: error:") for ln in lines), cap.err
@@ -68,7 +71,7 @@ def test_batch_survives_a_bad_file(clouds, tmp_path, capsys):
     assert main(["fit-shape", "--batch", str(tmp_path)]) == 1
     cap = capsys.readouterr()
     assert cap.out.count("eps1=") == 2 and "c_bad" not in cap.out
-    assert cap.err.count("c_bad.txt") == 1 and "1 of 3 files failed" in cap.err
+    assert cap.err.count("c_bad.txt") == 1 and "2 of 4 files failed" in cap.err
 
 
 def test_far_from_the_origin_fits_as_near_it(clouds, tmp_path, capsys):

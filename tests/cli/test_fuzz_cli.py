@@ -81,6 +81,11 @@ def _set(ds_path, value, index=None):
     return _h5(fn)
 
 
+def _replace(f, ds_path, value):
+    del f[ds_path]
+    f[ds_path] = np.asarray(value, np.float32)
+
+
 def _attr(group, key, value):
     return _h5(lambda f: f[group].attrs.__setitem__(key, value))
 
@@ -162,6 +167,12 @@ LOG_CASES = [
         Ellipsis, f["steps/forces"][()] * 1e30)), "beyond 10000 N"),
     ("pusher-shape", _set("steps/pusher", np.zeros((3, 3))), "/steps/pusher has shape (3, 3)"),
     ("images-shape", _set("steps/images", np.zeros((4, 32, 32))), "/steps/images has shape"),
+    # (the pool logs have T = 4 steps: logfactory.write_logs)
+    ("forces-extra-row", _h5(lambda f: _replace(f, "steps/forces", np.r_[
+        f["steps/forces"][()], f["steps/forces"][-1:]])),
+     "/steps/forces has 5 rows, but /object/poses"),
+    ("poses-extra-row", _h5(lambda f: _replace(f, "object/poses", np.r_[
+        f["object/poses"][()], f["object/poses"][-1:]])), "/object/poses has shape (6, 3)"),
     ("missing-forces", _h5(lambda f: f["steps"].__delitem__("forces")), "missing /steps/forces"),
     ("missing-push", _h5(lambda f: f.__delitem__("push")), "missing group /push"),
     ("missing-friction", _h5(lambda f: f["object"].attrs.__delitem__("friction")),
@@ -236,6 +247,7 @@ def test_mixed_folder_keeps_every_good_result(pool, tmp_path, capsys):
     _truncate(0.6)(str(d / "trunc.h5"))
     shutil.copyfile(paths[1], d / "nanfric.h5")
     _attr("object", "friction", np.nan)(str(d / "nanfric.h5"))
+    os.mkfifo(d / "pipe.h5")  # named like a log: reported, neither opened nor skipped
     out = tmp_path / "r.json"
     old = os.umask(0o027)
     try:
@@ -243,13 +255,14 @@ def test_mixed_folder_keeps_every_good_result(pool, tmp_path, capsys):
     finally:
         os.umask(old)
     assert rc == 1 and "Traceback" not in err
-    assert err.count("vtcm: error:") == 2 and "trunc.h5" in err and "nanfric.h5" in err
+    assert err.count("vtcm: error:") == 3 and "trunc.h5" in err and "nanfric.h5" in err
+    assert "pipe.h5: not a regular file" in err
     doc = json.loads(out.read_text())
     assert set(doc["results"]) == {"good-0", "good-1", "good-2", "good-masked"}
-    assert set(doc["errors"]) == {"trunc", "nanfric"}
+    assert set(doc["errors"]) == {"trunc", "nanfric", "pipe"}
     for r in doc["results"].values():
         assert np.all(np.isfinite(r["mass_trajectory"])) and r["health"]["nonfinite"] == 0
-    assert "4 interactions estimated, 2 failed" in stdout
+    assert "4 interactions estimated, 3 failed" in stdout
     assert stat.S_IMODE(os.stat(out).st_mode) == 0o640  # 0o666 & ~umask
 
 

@@ -117,7 +117,8 @@ def _collect(items) -> list[str]:
     for it in items:
         if os.path.isdir(it):
             paths += sorted(p for p in glob.glob(os.path.join(it, "*"))
-                            if p.lower().endswith(LOG_SUFFIXES) and os.path.isfile(p))
+                            if p.lower().endswith(LOG_SUFFIXES) and not os.path.isdir(p))
+            # (a FIFO named like a log is listed: the reader names it as not a regular file)
         elif os.path.exists(it):
             paths.append(it)
         else:

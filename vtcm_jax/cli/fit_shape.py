@@ -104,8 +104,8 @@ def _run_batch(folder: str, kw: dict, as_json: bool) -> int:
 
     if not os.path.isdir(folder):
         raise InputError(f"{folder}: not a directory")
-    names = sorted(n for n in os.listdir(folder)
-                   if not n.startswith(".") and pointcloud.is_cloud_file(os.path.join(folder, n)))
+    names = sorted(n for n in os.listdir(folder) if not n.startswith(".")
+                   and pointcloud.has_cloud_suffix(os.path.join(folder, n)))
     if not names:
         raise InputError(f"{folder}: no point cloud files ({', '.join(pointcloud.CLOUD_SUFFIXES)})")
     entries, clouds, slots = [], [], []

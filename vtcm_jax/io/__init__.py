@@ -21,6 +21,7 @@ from vtcm_jax.io.clouds import MIN_POINTS as MIN_POINTS
 from vtcm_jax.io.clouds import SUBSAMPLE_SEED as SUBSAMPLE_SEED
 from vtcm_jax.io.clouds import depth_to_points as depth_to_points
 from vtcm_jax.io.clouds import fuse_views as fuse_views
+from vtcm_jax.io.clouds import has_cloud_suffix as has_cloud_suffix
 from vtcm_jax.io.clouds import is_cloud_file as is_cloud_file
 from vtcm_jax.io.clouds import load_cloud as load_cloud
 from vtcm_jax.io.clouds import pad_clouds as pad_clouds

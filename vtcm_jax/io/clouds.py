@@ -302,8 +302,14 @@ def _ply_vertex_count(path: str) -> int | None:
 
 
 def is_cloud_file(path: str) -> bool:
-    """True for a file whose suffix :func:`load_cloud` knows."""
-    return os.path.isfile(path) and os.path.splitext(path)[1].lower() in CLOUD_SUFFIXES
+    """True for a regular file whose suffix :func:`load_cloud` knows."""
+    return os.path.isfile(path) and has_cloud_suffix(path)
+
+
+def has_cloud_suffix(path: str) -> bool:
+    """True for anything but a folder whose suffix :func:`load_cloud` knows: a batch lists these,
+    so a FIFO or device named like a cloud is reported as bad rather than skipped."""
+    return not os.path.isdir(path) and os.path.splitext(path)[1].lower() in CLOUD_SUFFIXES
 
 
 # ----------------------------------------------------------------------------- from cameras

@@ -394,12 +394,46 @@ def _collect(get, file: str) -> Interaction:
         v = _convert(fld, get(fld, cam), file)
         if (cam, fld.attr) in _SIZE_SYMBOLS:
             env[_SIZE_SYMBOLS[cam, fld.attr]] = v
-        _check(fld, v, file, env)
+        try:
+            _check(fld, v, file, env)
+        except InputError:
+            _blame_step_count(fld, v, get, file, env["T"])
+            raise
         (cams[cam] if cam else vals)[fld.attr] = float(v) if fld.shape == () else v
     vals["cameras"] = {n: CameraRecord(**c) for n, c in cams.items()}
     inter = Interaction(**vals)
     _cross_checks(inter, file)
     return inter
+
+
+def _steps_implied(fld: Field, v) -> int | None:
+    """The step count T that the leading dimension of ``v`` implies (None: not a T field)."""
+    if fld.shape is None or not fld.shape or fld.shape[0] not in ("T", "T+1"):
+        return None
+    n = np.shape(v)[0] if np.ndim(v) else None
+    return None if n is None else n - (fld.shape[0] == "T+1")
+
+
+def _blame_step_count(fld: Field, v, get, file: str, t_forces: int) -> None:
+    """Raise a clearer error when ``fld`` fails its shape check on the step count because
+    /steps/forces (which sets T) is the odd one out: the other per-step fields agree on another
+    T. Returns (leaving the original error to stand) otherwise. Runs on the error path only."""
+    t_here = _steps_implied(fld, v)
+    if t_here is None or t_here == t_forces:
+        return
+    votes = {}
+    for g in FIELDS:
+        if g.attr != "forces" and g.shape and g.shape[0] in ("T", "T+1"):
+            try:
+                t = _steps_implied(g, _convert(g, get(g, None), file))
+            except InputError:
+                continue
+            if t is not None:
+                votes.setdefault(t, []).append(g.where)
+    best = max(votes.items(), key=lambda kv: len(kv[1]), default=None)
+    if best and best[0] != t_forces and len(best[1]) >= 2:
+        raise InputError(f"{file}: /steps/forces has {t_forces} rows, but "
+                         f"{' and '.join(best[1])} imply T = {best[0]} steps")
 
 
 def validate_interaction(inter: Interaction, name: str = "interaction") -> Interaction:
