@@ -74,6 +74,31 @@ def test_batch_survives_a_bad_file(clouds, tmp_path, capsys):
     assert cap.err.count("c_bad.txt") == 1 and "2 of 4 files failed" in cap.err
 
 
+def test_a_non_finite_fit_is_an_error_not_a_result(clouds, tmp_path, capsys, monkeypatch):
+    """A fit with a NaN parameter (the guard behind the input checks) is reported, alone and
+    as one file of a batch whose other fit stands, and never printed as a result."""
+    from vtcm_jax import shape
+
+    d, shapes, _ = clouds
+    real = shape.fit_to_dict
+    monkeypatch.setattr(shape, "fit_to_dict", lambda f: {**real(f), "sigma2": float("nan")})
+    assert main(["fit-shape", str(d / "a.npy"), "--json"]) == 2
+    cap = capsys.readouterr()
+    assert cap.out == "" and "a.npy: the fit did not converge (non-finite sigma2)" in cap.err
+    for name in ("a.npy", "b.xyz"):
+        (tmp_path / name).write_bytes((d / name).read_bytes())
+    calls = iter(range(2))
+    monkeypatch.setattr(shape, "fit_to_dict", lambda f: {**real(f), **(
+        {"scale": [float("nan")] * 3} if next(calls) == 1 else {})})
+    assert main(["fit-shape", "--batch", str(tmp_path), "--json"]) == 1
+    cap = capsys.readouterr()
+    entries = json.loads(cap.out)
+    _check_fit(entries[0], shapes[0])
+    assert entries[1] == {"file": str(tmp_path / "b.xyz"), "error": str(tmp_path / "b.xyz")
+                          + ": the fit did not converge (non-finite scale)"}
+    assert "1 of 2 files failed" in cap.err and "NaN" not in cap.out
+
+
 def test_far_from_the_origin_fits_as_near_it(clouds, tmp_path, capsys):
     """A cloud 1e5 m off in x and y fits as it does at the origin, alone and in a batch (float32
     lost its shape: ax 0.0244 for 0.030 m, at 1e6 m "all points lie on a line"); one 1e6 m

@@ -574,7 +574,67 @@ ARG_CASES = [
         "estimate", p[1][0], "--prior", _write(t / "pr.json", '{"mass_mean": "0.5", '
                                                '"mass_std": 0.1}'), "--out", str(t / "r.json")],
      2, "needs numeric mass_mean and mass_std", "r.json"),
+    # output paths that cannot name a file: refused before any work
+    ("estimate-out-empty", lambda t, p: ["estimate", p[1][0], "--out", ""], 2,
+     "--out: empty path", None),
+    ("simulate-out-empty", lambda t, p: ["simulate", "--objects", _spec(t), "--out", ""], 2,
+     "--out: empty path", None),
+    ("demo-out-empty", lambda t, p: ["demo", "--objects", _spec(t), "--out", " "], 2,
+     "--out: empty path", None),
+    ("study-out-empty", lambda t, p: ["study", "--out", ""], 2, "--out: empty path", None),
+    ("estimate-out-name-too-long", lambda t, p: ["estimate", p[1][0], "--out",
+                                                 str(t / ("r" * 300 + ".json"))], 2,
+     "a path component of 305 bytes", None),
+    ("simulate-name-too-long", lambda t, p: ["simulate", "--objects", _spec(t, name="a" * 300),
+                                             "--out", str(t / "sim")], 2,
+     "objects[0].name: 300 characters, at most 200", "sim"),
+    # sizes beyond what one program holds (int32 indices): one line, not an OverflowError
+    ("study-steps-huge", lambda t, p: ["study", "--out", str(t / "st"), "--steps", "100000000"],
+     2, "--steps: must be in [2, 600]", "st"),
+    ("study-seeds-huge", lambda t, p: ["study", "--out", str(t / "st"), "--seeds", "100000000"],
+     2, "--seeds: must be in [2, 1000]", "st"),
+    ("study-predictability-empty-item", lambda t, p: ["study", "--out", str(t / "st"),
+                                                      "--predictability", "0,,1"], 2,
+     "--predictability: expected comma-separated numbers", "st"),
+    ("simulate-pushes-huge", _with_spec("simulate", "sim", "--pushes", "100000000"), 2,
+     "--pushes: must be in [1, 1000]", "sim"),
+    ("simulate-batch-huge", _with_spec("simulate", "sim", "--batch", "100000000"), 2,
+     "--batch: must be in [1, 4096]", "sim"),
+    # inputs that exist but are not files: named as what they are, not "no such file"
+    ("estimate-prior-folder", lambda t, p: ["estimate", p[1][0], "--prior", str(t), "--out",
+                                            str(t / "r.json")], 2, "is a folder", "r.json"),
+    ("simulate-objects-fifo", lambda t, p: ["simulate", "--objects", _fifo(t / "s.json"),
+                                            "--out", str(t / "sim")], 2,
+     "s.json: not a regular file", "sim"),
+    ("fit-shape-symlink-loop", lambda t, p: ["fit-shape", _link_loop(t / "loop.npy")], 2,
+     "loop.npy: a symbolic link that loops", None),
+    ("fit-shape-truncated-npy", lambda t, p: ["fit-shape", _truncated_npy(t)], 2,
+     "truncated or corrupt .npy file", None),
+    ("fit-shape-beyond-any-scene", lambda t, p: ["fit-shape", _far_cloud(t)], 2,
+     "e+37 m, beyond the 1e+09 m of any scene", None),
 ]
+
+
+def _fifo(path):
+    os.mkfifo(path)
+    return str(path)
+
+
+def _link_loop(path):
+    os.symlink(path.name, path)  # points at itself
+    return str(path)
+
+
+def _truncated_npy(t):
+    np.save(t / "tr.npy", logfactory.box_cloud(np.random.default_rng(0)).astype(np.float64))
+    data = (t / "tr.npy").read_bytes()
+    (t / "tr.npy").write_bytes(data[:-50])
+    return str(t / "tr.npy")
+
+
+def _far_cloud(t):
+    np.save(t / "far.npy", logfactory.box_cloud(np.random.default_rng(0)) * 1e37 / 0.03)
+    return str(t / "far.npy")
 
 
 def _write_bytes(path, data: bytes):

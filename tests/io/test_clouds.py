@@ -144,6 +144,26 @@ def test_folder_and_fifo_are_named_as_such(tmp_path):
     assert not pointcloud.is_cloud_file(str(tmp_path / "pipe.npy"))
 
 
+def test_stray_points_are_named_not_taken_for_a_unit_or_a_line(cloud, tmp_path):
+    """One point far from a good cloud: at 5 m the warning says stray points (not millimetres);
+    at 1e6 m the rank test's "line" names the stray point as the cause; a symbolic link to
+    itself is named as such; beyond MAX_COORD a cloud is refused."""
+    one = np.r_[cloud, [[5.0, 5.0, 5.0]]]
+    msg = pointcloud.unit_warning(one, name="c")
+    assert "98 % of the points span" in msg and "stray points" in msg and "look like" not in msg
+    assert "look like mm" in pointcloud.unit_warning(cloud * 1e3, name="c")
+    with pytest.raises(InputError, match=r"on a line at the scale set by 1 point\(s\)"):
+        pointcloud.validate_cloud(np.r_[cloud, [[1e6, 1e6, 1e6]]])
+    with pytest.raises(InputError, match=r"on a line$"):  # a real line: no note
+        pointcloud.validate_cloud(np.linspace(0, 1, 50)[:, None] * [1.0, 2.0, 3.0])
+    with pytest.raises(InputError, match="beyond the 1e\\+09 m"):
+        pointcloud.validate_cloud(cloud * 1e12)
+    pointcloud.validate_cloud(cloud + 1e8)  # far but representable: accepted
+    os.symlink("loop.npy", tmp_path / "loop.npy")
+    with pytest.raises(InputError, match="loop.npy: a symbolic link that loops or leads nowhere"):
+        pointcloud.load_cloud(str(tmp_path / "loop.npy"))
+
+
 def test_load_mesh_samples_its_surface(tmp_path):
     """A mesh file gives MESH_SAMPLES points uniform on its surface (a box mesh has only 8
     vertices), the same points every time."""

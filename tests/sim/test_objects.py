@@ -96,7 +96,9 @@ def _spec(**obj):
     (dict(shape={"type": "torus"}), "objects[1].shape.type: unknown type 'torus'"),
     (dict(shape={"type": "box", "half_extents": [0.1, 0.1]}),
      "objects[1].shape.half_extents: expected a list of 3 numbers"),
-    (dict(shape={"type": "mesh", "path": "nope.stl"}), "objects[1].shape.path: file not found"),
+    (dict(shape={"type": "mesh", "path": "nope.stl"}), "objects[1].shape.path: no such file: "),
+    (dict(shape={"type": "mesh", "path": "."}), "objects[1].shape.path: is a folder: "),
+    (dict(name="a" * 201), "objects[1].name: 201 characters, at most 200"),  # names log files
     (dict(shape={"type": "superquadric", "eps1": 3, "eps2": 1, "semi_axes": [0.1, 0.1, 0.1]}),
      "objects[1].shape.eps1: must be in [0.1, 2]"),
     (dict(shape={"type": "prism", "sides": 2, "radius": 0.1, "half_height": 0.1}),

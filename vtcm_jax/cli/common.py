@@ -20,6 +20,11 @@ MAX_FORCE_NOISE = 30.0  # N: the largest sliding force a spec may ask for (sim.o
 MAX_ORDERS = 1000  # vtcm demo --orders: each order is a whole vmapped loop
 MAX_PUSHES = 100  # vtcm demo --max-pushes: 100 pushes of 5 s are over 8 min of robot time
 MAX_DEPTH_NOISE = 0.1  # m, vtcm simulate --depth-noise: the observation camera sees 22 cm
+MAX_SIM_PUSHES = 1000  # vtcm simulate --pushes: one log file per push and object
+MAX_BATCH = 4096  # vtcm simulate --batch: one MJX state per push held at once
+MAX_SEEDS = 1000  # vtcm study --seeds: sets per cell, all vmapped in one program
+MAX_STUDY_OBJECTS = 1000  # vtcm study --objects: one lax.scan step each, a GP of that capacity
+MAX_STUDY_STEPS = 600  # vtcm study --steps of 0.1 s: 60 s, vtcm simulate's longest push
 
 
 def check_alpha(alpha: float, form: str) -> float:

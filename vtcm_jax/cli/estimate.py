@@ -119,7 +119,7 @@ def _collect(items) -> list[str]:
             paths += sorted(p for p in glob.glob(os.path.join(it, "*"))
                             if p.lower().endswith(LOG_SUFFIXES) and not os.path.isdir(p))
             # (a FIFO named like a log is listed: the reader names it as not a regular file)
-        elif os.path.exists(it):
+        elif os.path.exists(it) or os.path.islink(it):  # a bad link: the reader names it
             paths.append(it)
         else:
             raise InputError(f"{it}: no such file or folder")

@@ -68,6 +68,14 @@ def _summary(name: str, d: dict) -> str:
             f"switches={d['switches']}")
 
 
+def _nonfinite(d: dict) -> str | None:
+    """An error line for a fit with a NaN or infinite parameter (None when all are finite):
+    never printed as a result."""
+    bad = [k for k, v in d.items() if isinstance(v, float | int | list)
+           and not np.all(np.isfinite(np.asarray(v, float)))]
+    return f"the fit did not converge (non-finite {', '.join(bad)})" if bad else None
+
+
 def _load(path: str):
 
     with warnings.catch_warnings(record=True) as caught:
@@ -94,6 +102,8 @@ def run(args) -> int:
                              f"it with --batch {args.file}")
         pts = _load(args.file)
         d = shape.fit_to_dict(shape.fit_superquadric(pts, **kw))
+        if _nonfinite(d):
+            raise InputError(f"{args.file}: {_nonfinite(d)}")
         print(json.dumps({"file": args.file, **d}) if args.json else _summary(args.file, d))
         return 0
     return _run_batch(args.batch, kw, args.json)
@@ -137,14 +147,19 @@ def _run_batch(folder: str, kw: dict, as_json: bool) -> int:
                 bar.update(len(part))
                 bar.set_description("fit")
         for i, f in zip(slots, fits, strict=True):
-            entries[i].update(shape.fit_to_dict(f))
+            d = shape.fit_to_dict(f)
+            why = _nonfinite(d)
+            if why:
+                tqdm.write(f"vtcm: error: {entries[i]['file']}: {why}", file=sys.stderr)
+                d = {"error": f"{entries[i]['file']}: {why}"}
+            entries[i].update(d)
     if as_json:
         print(json.dumps(entries, indent=1))
     else:  # failures were named on stderr already
         for e in entries:
             if "error" not in e:
                 print(_summary(e["file"], e))
-    n_bad = len(entries) - len(clouds)
+    n_bad = sum("error" in e for e in entries)
     if n_bad:
         sys.stderr.write(f"vtcm: {n_bad} of {len(entries)} files failed\n")
     return 1 if n_bad else 0

@@ -7,7 +7,14 @@ import os
 
 import jax
 
-from vtcm_jax.cli.common import MAX_DEPTH_NOISE, MAX_FORCE_NOISE, add_command, progress_bar
+from vtcm_jax.cli.common import (
+    MAX_BATCH,
+    MAX_DEPTH_NOISE,
+    MAX_FORCE_NOISE,
+    MAX_SIM_PUSHES,
+    add_command,
+    progress_bar,
+)
 from vtcm_jax.errors import InputError, check_range, check_seed
 from vtcm_jax.io.files import check_output_dir
 from vtcm_jax.io.logs import read_settings, write_interaction
@@ -102,10 +109,8 @@ def register(subparsers) -> None:
 def run(args) -> int:
     """Run ``vtcm simulate`` with parsed ``args``; returns the exit code."""
     check_seed(args.seed)
-    if args.pushes < 1:
-        raise InputError("--pushes: must be >= 1")
-    if args.batch < 1:
-        raise InputError("--batch: must be >= 1")
+    check_range("--pushes", args.pushes, 1, MAX_SIM_PUSHES)
+    check_range("--batch", args.batch, 1, MAX_BATCH)
     steps = args.duration / rollout.DT
     if not rollout.DT <= args.duration <= 60 or abs(steps - round(steps)) > 1e-6:
         raise InputError(f"--duration: must be a multiple of the {rollout.DT:g} s control step "

@@ -5,7 +5,15 @@ from __future__ import annotations
 import argparse
 import os
 
-from vtcm_jax.cli.common import MAX_SIGMA_POINTS, check_alpha, progress_bar
+from vtcm_jax.cli.common import (
+    MAX_ORDERS,
+    MAX_SEEDS,
+    MAX_SIGMA_POINTS,
+    MAX_STUDY_OBJECTS,
+    MAX_STUDY_STEPS,
+    check_alpha,
+    progress_bar,
+)
 from vtcm_jax.errors import InputError, check_range, check_seed
 from vtcm_jax.io.files import check_output_dir
 
@@ -31,7 +39,7 @@ default 4 x 4 grid takes tens of minutes; it runs outside CI.
 
 def _floats(flag: str, text: str, lo: float, hi: float) -> list[float]:
     try:
-        vals = [float(v) for v in text.split(",") if v.strip()]
+        vals = [float(v) for v in text.split(",")]  # an empty item is a typo: refused
     except ValueError:
         raise InputError(f"{flag}: expected comma-separated numbers, got {text!r}") from None
     if not vals or not all(lo <= v <= hi for v in vals):
@@ -50,10 +58,12 @@ def register(subparsers) -> None:
                    help="std of ln density across a set, each in [0, 3] (default 0,0.33,0.67,1)")
     p.add_argument("--force-noise", default=None, metavar="N,...",
                    help="force noise, N, each in [0.001, 20] (default 0.1,0.5,1,2)")
-    p.add_argument("--seeds", type=int, default=5, help="sets per cell (default 5)")
+    p.add_argument("--seeds", type=int, default=5,
+                   help=f"sets per cell, 2 to {MAX_SEEDS} (default 5)")
     p.add_argument("--orders", type=int, default=3, help="visiting orders per set (default 3)")
     p.add_argument("--objects", type=int, default=15, help="objects per set (default 15)")
-    p.add_argument("--steps", type=int, default=50, help="push steps of 0.1 s (default 50)")
+    p.add_argument("--steps", type=int, default=50,
+                   help=f"push steps of 0.1 s, 2 to {MAX_STUDY_STEPS} (default 50)")
     p.add_argument("--sigma-points", type=int, default=100,
                    help="C, the Monte-Carlo sigma points of the dual filter (default 100)")
     p.add_argument("--surprise", choices=("mahalanobis", "literal", "nll", "bayesian"),
@@ -78,10 +88,11 @@ def run(args) -> int:
             else _floats("--predictability", args.predictability, 0.0, 3.0))
     noise = (list(study.FORCE_NOISE) if args.force_noise is None
              else _floats("--force-noise", args.force_noise, 1e-3, 20.0))
-    for flag, v, lo in (("--seeds", args.seeds, 2), ("--orders", args.orders, 1),
-                        ("--objects", args.objects, 3), ("--steps", args.steps, 2)):
-        if v < lo:
-            raise InputError(f"{flag}: must be >= {lo}")
+    for flag, v, lo, hi in (("--seeds", args.seeds, 2, MAX_SEEDS),
+                            ("--orders", args.orders, 1, MAX_ORDERS),
+                            ("--objects", args.objects, 3, MAX_STUDY_OBJECTS),
+                            ("--steps", args.steps, 2, MAX_STUDY_STEPS)):
+        check_range(flag, v, lo, hi)
     check_range("--sigma-points", args.sigma_points, 8, MAX_SIGMA_POINTS)
     if args.alpha is not None:
         check_alpha(args.alpha, args.surprise or "mahalanobis")

@@ -16,6 +16,7 @@ from vtcm_jax.io import priors as priors
 from vtcm_jax.io import slab as slab
 from vtcm_jax.io.clouds import CLOUD_SUFFIXES as CLOUD_SUFFIXES
 from vtcm_jax.io.clouds import EXTENT_RANGE as EXTENT_RANGE
+from vtcm_jax.io.clouds import MAX_COORD as MAX_COORD
 from vtcm_jax.io.clouds import MESH_SAMPLES as MESH_SAMPLES
 from vtcm_jax.io.clouds import MIN_POINTS as MIN_POINTS
 from vtcm_jax.io.clouds import SUBSAMPLE_SEED as SUBSAMPLE_SEED
@@ -30,11 +31,13 @@ from vtcm_jax.io.clouds import subsample as subsample
 from vtcm_jax.io.clouds import subsample_keys as subsample_keys
 from vtcm_jax.io.clouds import unit_warning as unit_warning
 from vtcm_jax.io.clouds import validate_cloud as validate_cloud
+from vtcm_jax.io.files import NAME_MAX as NAME_MAX
 from vtcm_jax.io.files import atomic_write as atomic_write
 from vtcm_jax.io.files import bench_results_dir as bench_results_dir
 from vtcm_jax.io.files import check_output_dir as check_output_dir
 from vtcm_jax.io.files import check_output_file as check_output_file
 from vtcm_jax.io.files import current_umask as current_umask
+from vtcm_jax.io.files import file_problem as file_problem
 from vtcm_jax.io.files import json_lines as json_lines
 from vtcm_jax.io.files import write_json_atomic as write_json_atomic
 from vtcm_jax.io.files import xdg_dir as xdg_dir

@@ -14,6 +14,7 @@ import numpy as np
 
 from vtcm_jax.errors import InputError
 from vtcm_jax.geometry.camera import backproject_depth
+from vtcm_jax.io.files import file_problem
 from vtcm_jax.util.padding import capacity as default_capacity
 
 MIN_POINTS = 10
@@ -22,12 +23,18 @@ CLOUD_SUFFIXES = (".npy", ".ply", ".xyz", ".txt", ".pts", ".csv", ".obj", ".stl"
 
 
 # ----------------------------------------------------------------------------- validation
+# m: 1,000 km. Georeferenced clouds (UTM northings up to 1e7 m) fit; beyond it a fit would
+# lose the object's millimetres to float rounding and overflow float32's squares
+MAX_COORD = 1e9
+
+
 def validate_cloud(points, *, name: str = "points", min_points: int = MIN_POINTS,
                    dtype=np.float32) -> np.ndarray:
     """Check a cloud and return it as ``[N, 3]`` of ``dtype`` (float32; float64 keeps the
     coordinates of a cloud far from the origin exact).
 
-    Rows with NaN/inf are dropped with a warning when at least ``min_points`` valid rows remain.
+    Rows with NaN/inf are dropped with a warning when at least ``min_points`` valid rows remain;
+    a coordinate beyond :data:`MAX_COORD` is refused.
     Raises :class:`InputError` for a non-numeric or wrongly shaped array (bool, complex, string
     or structured dtypes are not coordinates), an empty cloud, fewer than ``min_points`` valid
     points, or points that all lie on a line or a plane (rank test on the singular values of the
@@ -59,16 +66,29 @@ def validate_cloud(points, *, name: str = "points", min_points: int = MIN_POINTS
         a = a[finite]
     if a.shape[0] < min_points:
         raise InputError(f"{name}: {a.shape[0]} points, need at least {min_points}")
+    far = float(np.abs(a).max())
+    if far > MAX_COORD:
+        raise InputError(f"{name}: a coordinate of {far:.3g} m, beyond the {MAX_COORD:.0e} m "
+                         "of any scene in metres (another unit, or garbage?)")
     c = a - a.mean(0)
     sv = np.linalg.svd(c, compute_uv=False)
     if sv[0] <= 0:
         raise InputError(f"{name}: all points coincide")
     rel = sv / sv[0]
-    if rel[1] < 1e-6:
-        raise InputError(f"{name}: all points lie on a line")
-    if rel[2] < 1e-6:
-        raise InputError(f"{name}: all points lie on a plane")
+    for k, what in ((1, "a line"), (2, "a plane")):
+        if rel[k] < 1e-6:
+            raise InputError(f"{name}: all points lie on {what}" + _stray_note(a))
     return a.astype(dtype)
+
+
+def _stray_note(a: np.ndarray) -> str:
+    """What to add to a rank error when a few far points (not the object) set the cloud's
+    scale: one stray point 1,000 km away makes a box look like a line."""
+    d = np.linalg.norm(a - np.median(a, 0), axis=1)
+    typical = float(np.median(d))
+    n = int(np.sum(d > 100 * typical)) if typical > 0 else 0
+    return (f" at the scale set by {n} point(s) over 100x farther from the cloud's median than "
+            "is typical (stray points? remove them)") if n else ""
 
 
 # ----------------------------------------------------------------------------- loading
@@ -81,12 +101,10 @@ def load_cloud(path: str) -> np.ndarray:
     ``binary``: its x, y, z fields), and anything :func:`trimesh.load` reads (``.ply``, ``.obj``,
     ``.stl``, ...): a point cloud gives its points, a mesh :data:`MESH_SAMPLES` points drawn
     uniformly on its surface (seeded: the same file gives the same cloud)."""
-    if os.path.isdir(path):
-        raise InputError(f"{path}: is a folder, not a point cloud file")
-    if not os.path.exists(path):
-        raise InputError(f"{path}: no such file")
-    if not os.path.isfile(path):  # a FIFO or device: opening it could block or never end
-        raise InputError(f"{path}: not a regular file")
+    why = file_problem(path)
+    if why:
+        raise InputError(f"{path}: {why}" + (", not a point cloud file" if why == "is a folder"
+                                              else ""))
     ext = os.path.splitext(path)[1].lower()
     try:
         if ext == ".npy":
@@ -129,7 +147,13 @@ def unit_warning(points, *, name: str = "points") -> str | None:
     lo, hi = EXTENT_RANGE
     if lo <= ext <= hi:
         return None
-    guess = next((u for u, s in _UNITS if lo <= ext * s <= hi), None)
+    # the 1-99 % span: a few stray points must not pass for a unit
+    core = float(np.max(np.percentile(p, 99, 0) - np.percentile(p, 1, 0))) if len(p) >= 100 \
+        else ext
+    if lo <= core <= hi:
+        return (f"{name}: extent {ext:.3g} m is outside {lo * 1e3:g} mm .. {hi:g} m, but 98 % of "
+                f"the points span {core:.3g} m: a few stray points lie far from the rest")
+    guess = next((u for u, s in _UNITS if lo <= core * s <= hi), None)
     hint = (f"the coordinates look like {guess}: multiply by {dict(_UNITS)[guess]:g} to get "
             "metres" if guess else "no common unit explains it")
     return (f"{name}: extent {ext:.3g} m is outside {lo * 1e3:g} mm .. {hi:g} m; {hint} "
@@ -144,8 +168,11 @@ def _load_npy(path: str) -> np.ndarray:
                          "cloud with numpy.save, or name a text file .xyz)")
     try:
         a = np.load(path, allow_pickle=False)
-    except ValueError:  # an object array: Python objects, not numbers
-        raise InputError(f"{path}: holds Python objects, not a numeric N x 3 array") from None
+    except ValueError as e:
+        if "allow_pickle" in str(e):  # an object array: Python objects, not numbers
+            raise InputError(f"{path}: holds Python objects, not a numeric N x 3 array") from None
+        # the header promises more data than the file holds
+        raise InputError(f"{path}: truncated or corrupt .npy file ({e})") from None
     if a.dtype.kind not in "iuf":  # bool, complex, strings, structured: not coordinates
         raise InputError(f"{path}: dtype {a.dtype} is not coordinates (need an integer or "
                          "float N x 3 array)")

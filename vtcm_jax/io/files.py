@@ -1,5 +1,6 @@
 """Output files: one atomic-write helper for every file the package writes, and the checks of an
-output path that commands run before any work.
+output path that commands run before any work (and :func:`file_problem`, why an input path is
+not a readable file).
 
 :func:`atomic_write` writes through a temporary file in the target folder and ``os.replace``,
 so an interrupted write leaves either the old file or none, never half a file; the result gets
@@ -16,6 +17,21 @@ import time
 from collections.abc import Callable
 
 from vtcm_jax.errors import InputError
+
+
+def file_problem(path: str) -> str | None:
+    """Why ``path`` cannot be read as a file, as the end of an error line ("is a folder", "not a
+    regular file (a FIFO, device or socket)", "a symbolic link that loops or leads nowhere",
+    "no such file"), or None for a regular file. A FIFO is never opened: reading it may block."""
+    if os.path.isfile(path):
+        return None
+    if os.path.isdir(path):
+        return "is a folder"
+    if os.path.islink(path) and not os.path.exists(path):
+        return "a symbolic link that loops or leads nowhere"
+    if os.path.exists(path):
+        return "not a regular file (a FIFO, device or socket)"
+    return "no such file"
 
 
 def current_umask() -> int:
@@ -111,6 +127,20 @@ def _existing_ancestor(path: str) -> str:
     return d
 
 
+NAME_MAX = 255  # bytes in one path component on Linux, macOS and Windows file systems
+
+
+def _check_path_text(path: str, flag: str) -> None:
+    """An empty path or a component too long for the file system fails here, before any work,
+    rather than when the first result is written."""
+    if not path.strip():
+        raise InputError(f"{flag}: empty path")
+    for part in path.split(os.sep):
+        if len(os.fsencode(part)) > NAME_MAX:
+            raise InputError(f"{flag}: a path component of {len(os.fsencode(part))} bytes "
+                             f"({part[:20]}...): the file system allows {NAME_MAX}")
+
+
 def _check_dir_writable(d: str, flag: str, shown: str) -> None:
     if not os.path.isdir(d):
         raise InputError(f"{flag}: {shown}: {d} is not a folder")
@@ -126,6 +156,7 @@ def check_output_file(path: str, flag: str = "--out") -> None:
     """Check, before any work, that the file ``path`` can be written (created or replaced)
     atomically: it is not a folder, and its folder (or the nearest existing ancestor, where the
     missing folders will be created) is a writable folder. Raises :class:`InputError`."""
+    _check_path_text(path, flag)
     if os.path.isdir(path):
         raise InputError(f"{flag}: {path} is a folder, expected a file name")
     _check_dir_writable(_existing_ancestor(os.path.dirname(os.path.abspath(path))), flag, path)
@@ -134,6 +165,7 @@ def check_output_file(path: str, flag: str = "--out") -> None:
 def check_output_dir(path: str, flag: str = "--out") -> None:
     """Check, before any work, that ``path`` is a writable folder or can be created as one.
     Creates nothing. Raises :class:`InputError`."""
+    _check_path_text(path, flag)
     if os.path.exists(path) and not os.path.isdir(path):
         raise InputError(f"{flag}: {path} exists and is not a folder")
     _check_dir_writable(_existing_ancestor(path), flag, path)

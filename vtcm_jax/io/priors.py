@@ -15,7 +15,7 @@ import numpy as np
 from vtcm_jax import cmgp
 from vtcm_jax.errors import InputError
 from vtcm_jax.geometry.superquadric import EPS_MAX, EPS_MIN, canonical
-from vtcm_jax.io.files import write_json_atomic
+from vtcm_jax.io.files import file_problem, write_json_atomic
 from vtcm_jax.util.padding import capacity
 
 FLAT = (cmgp.PRIOR_MEAN, cmgp.PRIOR_VAR)  # the paper's flat prior N(0.5, 0.25^2), kg and kg^2
@@ -93,13 +93,14 @@ def load_prior(spec: str, *, default_gp: str) -> Prior:
     if spec == "flat":
         return Prior("flat")
     path = default_gp if spec == "cm" else spec
-    if not os.path.isfile(path):
+    why = file_problem(path)
+    if why:
         hint = (
             " (run `vtcm demo` first, which writes it, or pass --prior FILE)"
-            if spec == "cm"
+            if spec == "cm" and why == "no such file"
             else ""
         )
-        raise InputError(f"--prior: {path}: no such file{hint}")
+        raise InputError(f"--prior: {path}: {why}{hint}")
     try:
         with open(path, "rb") as f:
             raw = f.read()

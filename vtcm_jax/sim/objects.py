@@ -46,10 +46,12 @@ import re
 import numpy as np
 
 from vtcm_jax.errors import InputError
+from vtcm_jax.io.files import file_problem
 from vtcm_jax.io.logs import MAX_FRICTION
 
 MU_TABLE = 0.3
 _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*$")  # no leading dot: a hidden log file
+NAME_LEN = 200  # characters: a log is NAME-K.h5, and a file name holds 255 bytes
 KINDS = ("box", "cylinder", "ellipsoid", "superquadric", "prism", "mesh")
 
 
@@ -393,6 +395,9 @@ def parse_spec(data, base_dir: str = ".") -> list[ObjectSpec]:
         if not isinstance(name, str) or not _NAME.match(name):
             raise InputError(f"{w}.name: missing or not a simple name ([A-Za-z0-9_.-]+, not "
                              "starting with a dot)")
+        if len(name) > NAME_LEN:
+            raise InputError(f"{w}.name: {len(name)} characters, at most {NAME_LEN} (it names "
+                             "the log files)")
         if name in names:
             raise InputError(f"{w}.name: duplicate name {name!r}")
         names.add(name)
@@ -429,8 +434,9 @@ def parse_spec(data, base_dir: str = ".") -> list[ObjectSpec]:
             if not isinstance(p, str):
                 raise InputError(f"{ws}.path: missing")
             full = p if os.path.isabs(p) else os.path.join(base_dir, p)
-            if not os.path.isfile(full):
-                raise InputError(f"{ws}.path: file not found: {full}")
+            why = file_problem(full)
+            if why:
+                raise InputError(f"{ws}.path: {why}: {full}")
             scale = _num(sh, "scale", ws) if "scale" in sh else 1.0
             spec = mesh_from_file(name, full, mass, fr, scale=scale, where=f"{ws}.path")
         _check_physical(spec, w)

@@ -8,6 +8,7 @@ import json
 import os
 
 from vtcm_jax.errors import InputError
+from vtcm_jax.io.files import file_problem
 from vtcm_jax.sim.household import household
 from vtcm_jax.sim.objects import ObjectSpec, paper30, parse_spec
 
@@ -18,11 +19,14 @@ def load_objects(arg: str) -> list[ObjectSpec]:
     """A built-in set by name (:data:`SETS`) or the specs of the JSON file at path ``arg``."""
     if arg in SETS:
         return SETS[arg]()
-    if os.path.isdir(arg):
+    why = file_problem(arg)
+    if why == "is a folder":
         raise InputError(f"--objects: {arg} is a folder, not a JSON spec file")
-    if not os.path.isfile(arg):
+    if why == "no such file":
         raise InputError(f"--objects: no such file {arg!r} (use 'paper30', 'household' or a "
                          "JSON spec)")
+    if why:
+        raise InputError(f"--objects: {arg}: {why}")
     try:
         with open(arg, "rb") as f:
             raw = f.read()
