@@ -76,11 +76,12 @@ def register(subparsers) -> None:
     p.add_argument("--seed", type=int, default=0,
                    help="seed of the push choice and the noise (integer >= 0, default 0)")
     p.add_argument("--pushes", type=int, default=1, metavar="K",
-                   help="pushes per object (default 1)")
+                   help=f"pushes per object, 1 to {MAX_SIM_PUSHES} (default 1)")
     p.add_argument("--duration", type=float, default=5.0,
                    help="push duration, s: a multiple of the 0.1 s control step in [0.1, 60] "
                         "(default 5)")
-    p.add_argument("--batch", type=int, default=32, help="pushes per MJX batch (default 32)")
+    p.add_argument("--batch", type=int, default=32,
+                   help=f"pushes per MJX batch, 1 to {MAX_BATCH} (default 32)")
     p.add_argument("--force-noise", type=float, default=0.0, metavar="N",
                    help="std of extra white force noise on top of the sensor model, N per "
                         "reading (default 0)")
