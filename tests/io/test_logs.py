@@ -280,3 +280,167 @@ def test_stack_cameras_of_records_equal_the_device_stack():
     assert nested.K.shape == (2, 3, 3, 3)
     with pytest.raises(InputError, match="one image size"):
         camera.stack_cameras([recs[0], L.CameraRecord.from_camera(cams[3])])
+
+
+# ----------------------------------------------------------------------------- robustness
+def _written(tmp_path, fn=None) -> str:
+    """A valid log, then changed by ``fn(open h5py.File)``."""
+    p = L.write_interaction(str(tmp_path / "a.h5"), _inter())
+    if fn is not None:
+        _corrupt(p, fn)
+    return p
+
+
+def _loop(name):
+    def fn(f):
+        del f[name]
+        f[name] = h5py.SoftLink("/" + name)  # a link to itself: h5py gives up (RuntimeError)
+    return fn
+
+
+@pytest.mark.parametrize("name", ["steps/forces", "steps/time", "object/beta", "push"])
+def test_soft_link_loop_is_an_input_error(tmp_path, name):
+    p = _written(tmp_path, _loop(name))
+    with pytest.raises(InputError, match=f"a.h5: /{name}: cannot follow its HDF5 link"):
+        L.read_interaction(p)
+
+
+# (sizes far beyond any machine's memory: without the check, allocating fails at once rather
+# than filling the memory, which a mere 15 GiB would do; the reviewer's case was 153 GiB)
+@pytest.mark.parametrize("name, shape, dtype, gzip, size", [
+    ("steps/images", (10**9, 64, 64), "f4", False, "15258.8 GiB"),  # the numeric fast path
+    ("steps/images", (10**9, 64, 64), "f4", True, "15258.8 GiB"),
+    ("steps/forces", (10**12, 2), "c8", False, "14901.2 GiB"),  # complex: the h5py slow path
+])
+def test_huge_declared_dataset_is_refused_before_reading(tmp_path, name, shape, dtype, gzip,
+                                                         size):
+    def fn(f):  # chunked and never written: a small file that declares a huge dataset
+        del f[name]
+        f.create_dataset(name, shape=shape, dtype=dtype, chunks=(1, *shape[1:]),
+                         compression="gzip" if gzip else None)
+    p = _written(tmp_path, fn)
+    assert os.path.getsize(p) < 2**20
+    want = rf"/{name} declares shape \({', '.join(map(str, shape))}\) \({size}\), more than "
+    with pytest.raises(InputError, match=want + "the 2 GiB"):
+        L.read_interaction(p)
+
+
+def test_memory_error_while_reading_is_an_input_error(tmp_path, monkeypatch):
+    p = _written(tmp_path)
+
+    def no_memory(*a):
+        raise MemoryError("Unable to allocate 1.5 GiB for an array")
+
+    monkeypatch.setattr(L, "_read_numeric", no_memory)
+    with pytest.raises(InputError, match="a.h5: not enough memory to read it"):
+        L.read_interaction(p)
+
+
+def test_log_locked_by_a_writer_is_not_called_corrupt(tmp_path, monkeypatch):
+    """HDF5 locks a file open for writing; a reader in another process is refused (in this
+    process h5py would share the open file instead)."""
+    import subprocess
+    import sys
+
+    monkeypatch.delenv("HDF5_USE_FILE_LOCKING", raising=False)  # "FALSE" turns locks off
+    p = _written(tmp_path)
+    hold = ("import sys, time, h5py; f = h5py.File(sys.argv[1], 'a', locking=True); "
+            "print('open', flush=True); time.sleep(60)")
+    child = subprocess.Popen([sys.executable, "-c", hold, p], stdout=subprocess.PIPE, text=True,
+                             env={k: v for k, v in os.environ.items()
+                                  if k != "HDF5_USE_FILE_LOCKING"})
+    try:
+        assert child.stdout.readline().strip() == "open"
+        with pytest.raises(InputError, match=r"a.h5: locked by another process \(still being "
+                                             r"written\?\)") as e:
+            L.read_interaction(p)
+        assert "corrupt" not in str(e.value)
+    finally:
+        child.kill()
+        child.wait()
+    assert L.read_interaction(p).mass == pytest.approx(0.3)  # the file was intact
+
+
+def _dataset(name, fn):
+    def change(f):
+        v = fn(f[name][()])
+        del f[name]
+        f[name] = v
+    return change
+
+
+@pytest.mark.parametrize("fn, msg", [
+    (_dataset("steps/forces", lambda v: v > 0.5), "/steps/forces has dtype bool, expected real "
+     "numbers"),
+    (_dataset("steps/forces", lambda v: v.astype("c8")), "/steps/forces has dtype complex64, "
+     "expected real numbers"),
+    (lambda f: f["object"].attrs.__setitem__("friction", True), "/object.friction has dtype "
+     "bool, expected a real number"),
+    (lambda f: f["object"].attrs.__setitem__("mass", 0.3 + 0j), "/object.mass has dtype "
+     "complex128, expected a real number"),
+    (lambda f: f["cameras/view0"].attrs.__setitem__("height", np.True_), "/cameras/view0.height "
+     "has dtype bool"),
+    (lambda f: f["object"].attrs.__setitem__("mass", "0.3"), r"/object.mass is not numeric "
+     r"\(dtype <U3\)"),
+])
+def test_bool_complex_and_text_values_of_numeric_fields_are_refused(tmp_path, fn, msg):
+    import warnings
+
+    p = _written(tmp_path, fn)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no ComplexWarning on the way
+        with pytest.raises(InputError, match="a.h5: " + msg):
+            L.read_interaction(p)
+
+
+def test_integer_values_of_numeric_fields_are_read(tmp_path):
+    p = _written(tmp_path, lambda f: (
+        _dataset("steps/forces", lambda v: np.ones(v.shape, np.int16))(f),
+        f["object"].attrs.__setitem__("friction", np.int64(1)),
+        f["cameras/view0"].attrs.__setitem__("height", np.uint16(120))))
+    b = L.read_interaction(p)
+    assert b.friction == 1.0 and b.cameras["view0"].height == 120
+    assert b.forces.dtype == np.float32 and (b.forces == 1).all()
+    with pytest.raises(InputError, match="interaction: /object.mass has dtype bool"):
+        L.validate_interaction(_inter()._replace(mass=True))
+
+
+@pytest.mark.parametrize("mass, ok", [
+    (L.MASS_RANGE[0], True), (L.MASS_RANGE[1], True), (float("nan"), True),  # NaN: unknown
+    (1e30, False), (300.0, False), (0.0005, False),  # 300: grams in a kg field
+])
+def test_logged_mass_must_be_physical(tmp_path, mass, ok):
+    from vtcm_jax.io import priors
+
+    assert L.MASS_RANGE is priors.MASS_RANGE  # one range for priors and logs
+    p = _written(tmp_path, lambda f: f["object"].attrs.__setitem__("mass", mass))
+    msg = rf"a.h5: /object.mass = {mass:g} kg is outside \[0.001, 100\] kg"
+    if ok:
+        assert L.read_interaction(p).mass == pytest.approx(mass, nan_ok=True)
+        return
+    with pytest.raises(InputError, match=msg.replace("+", r"\+")):
+        L.read_interaction(p)
+    with pytest.raises(InputError, match="/object.mass = "):  # nor written
+        L.write_interaction(str(tmp_path / "b.h5"), _inter()._replace(mass=mass))
+
+
+@pytest.mark.parametrize("ver, msg", [
+    (6.5, "schema_version 6.5 is not an integer"),
+    ("6", r"schema_version '6' is not an integer \(a string\)"),
+    (np.bytes_(b"6"), r"schema_version b'6' is not an integer \(a string\)"),
+    (True, r"schema_version True is not an integer \(a bool\)"),
+    (np.nan, "schema_version nan is not an integer"),
+    (np.array([6, 6]), r"schema_version \[6, 6\] is not an integer"),
+    (99, "schema_version 99 is not supported"),
+])
+def test_schema_version_must_be_a_readable_integer(tmp_path, ver, msg):
+    p = _written(tmp_path, lambda f: f.attrs.__setitem__("schema_version", ver))
+    with pytest.raises(InputError, match="a.h5: " + msg):
+        L.read_interaction(p)
+
+
+@pytest.mark.parametrize("ver", [6, np.int32(6), np.uint8(6), np.int64([6]), 6.0,
+                                 np.float32(6.0)])
+def test_schema_version_of_any_integer_type_is_read(tmp_path, ver):
+    p = _written(tmp_path, lambda f: f.attrs.__setitem__("schema_version", ver))
+    assert L.read_interaction(p).steps == 7

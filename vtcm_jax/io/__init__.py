@@ -45,6 +45,7 @@ from vtcm_jax.io.logs import CAMERA_FIELDS as CAMERA_FIELDS
 from vtcm_jax.io.logs import CAMERA_NAMES as CAMERA_NAMES
 from vtcm_jax.io.logs import DEFAULT_PUSHER_RADIUS as DEFAULT_PUSHER_RADIUS
 from vtcm_jax.io.logs import FIELDS as FIELDS
+from vtcm_jax.io.logs import MAX_DATASET_BYTES as MAX_DATASET_BYTES
 from vtcm_jax.io.logs import MAX_DT as MAX_DT
 from vtcm_jax.io.logs import MAX_FORCE as MAX_FORCE
 from vtcm_jax.io.logs import MAX_FRICTION as MAX_FRICTION

@@ -37,13 +37,17 @@ offline tare (``make_observations(..., retreat=)``); older files read with none.
 :func:`write_interaction` writes atomically (:func:`vtcm_jax.io.files.atomic_write`), so an
 interrupted write leaves no file. :func:`read_interaction` checks every field and raises
 :class:`vtcm_jax.errors.InputError` naming the file and the field; a truncated or corrupt file (an
-OSError inside h5py) is reported the same way.
+OSError inside h5py), a file locked by a process writing it, a link that cannot be followed and a
+dataset declaring more than :data:`MAX_DATASET_BYTES` are reported the same way. Numeric fields
+take integers or floats (not bools or complex numbers); masses must lie in
+:data:`vtcm_jax.io.priors.MASS_RANGE`.
 
 """
 
 from __future__ import annotations
 
-import os
+import errno
+import math
 from typing import Any, NamedTuple
 
 import h5py
@@ -51,7 +55,8 @@ import numpy as np
 
 from vtcm_jax.errors import InputError
 from vtcm_jax.geometry.camera import make_camera
-from vtcm_jax.io.files import atomic_write
+from vtcm_jax.io.files import atomic_write, file_problem
+from vtcm_jax.io.priors import MASS_RANGE
 
 SCHEMA_VERSION = 6
 READABLE_VERSIONS = (1, 2, 3, 4, 5, 6)
@@ -72,6 +77,10 @@ MAX_FRICTION = 3.0
 MAX_SPEED = 2.0  # m/s
 MAX_DT = 1.0  # s
 TIME_TOLERANCE = 0.05  # relative: the time stamps' median spacing must match dt within it
+# The most one dataset may declare, checked before it is read: a chunked dataset can declare
+# any shape in a small file, and reading it would allocate that much. A real log is far below:
+# a 64 x 64 float32 image is 16 KiB a step, so 2 GiB holds 131072 steps (3.6 h at 0.1 s).
+MAX_DATASET_BYTES = 2 * 2**30
 
 
 class Field(NamedTuple):
@@ -85,7 +94,8 @@ class Field(NamedTuple):
     doc: str
     check: str = ""  # "", ">0", ">=0", "unit" (norm 1), "range:lo:hi" (lo <= v < hi),
     #                  "choice" (one of `choices`), "maxabs:V" (|v| <= V), "in:lo:hi"
-    #                  (lo < v <= hi, a plausible physical range), "closed:lo:hi" (lo <= v <= hi)
+    #                  (lo < v <= hi, a plausible physical range), "closed:lo:hi" (lo <= v <= hi);
+    #                  several, space-separated, are checked in turn
     nan: bool = False  # NaN allowed (masked or unknown); infinities never are
     required: bool = True  # False: files without it read as `default`
     default: Any = None
@@ -118,8 +128,10 @@ FIELDS = (
       "file, JSON (a resumed run skips files with its own settings; version 5)",
       required=False, default=""),
     F("name", "/object.name", None, "str", "", "object name"),
-    F("mass", "/object.mass", None, "f8", "kg", "ground-truth mass (NaN: unknown)", ">0",
-      nan=True),
+    # the masses a prior may give (a gram to what a tabletop pusher could move): beyond them the
+    # file is in other units (grams?), and a batch's mass errors would be meaningless
+    F("mass", "/object.mass", None, "f8", "kg", "ground-truth mass (NaN: unknown)",
+      f">0 closed:{MASS_RANGE[0]:g}:{MASS_RANGE[1]:g}", nan=True),
     F("friction", "/object.friction", None, "f8", "", "table-object friction",
       f"in:0:{MAX_FRICTION:g}"),
     F("mu_r", "/object.mu_r", None, "f8", "", "finger-object friction",
@@ -191,19 +203,26 @@ def _camera_fields(name: str) -> tuple[Field, ...]:
 _CHECK_TEXT = {"unit": "|v| = 1"}
 
 
+def _check_text(c: str, f: Field) -> str:
+    """One check of ``f`` as the schema table shows it."""
+    if c == "choice":
+        return "|".join(f.choices)
+    if c.startswith("range:"):
+        return "[{}, {})".format(*c.split(":")[1:])
+    if c.startswith("closed:"):
+        return "[{}, {}]".format(*c.split(":")[1:])
+    if c.startswith("maxabs:"):
+        return f"|v| <= {float(c.split(':')[1]):g}"
+    return _CHECK_TEXT.get(c, c)
+
+
 def schema_table() -> str:
     """The schema as a text table (the one in this module's docstring)."""
     rows = [("location", "shape", "dtype", "unit", "NaN", "check", "description")]
     fields = (*FIELDS, *_camera_fields("<name>"))
     for f in fields:
         shape = "attr" if f.shape is None else "[" + ",".join(map(str, f.shape)) + "]"
-        check = _CHECK_TEXT.get(f.check, f.check)
-        if f.check == "choice":
-            check = "|".join(f.choices)
-        elif f.check.startswith("range:"):
-            check = "[{}, {})".format(*f.check.split(":")[1:])
-        elif f.check.startswith("maxabs:"):
-            check = f"|v| <= {float(f.check.split(':')[1]):g}"
+        check = " ".join(_check_text(c, f) for c in f.check.split())
         desc = f.doc + ("" if f.required else f" (optional, default {f.default!r})")
         rows.append((f.where, shape, f.dtype, f.unit, "yes" if f.nan else "", check, desc))
     w = [max(len(r[i]) for r in rows) for i in range(6)]
@@ -281,10 +300,20 @@ def _convert(f: Field, v, file: str):
         if not isinstance(v, str | np.str_):
             raise InputError(f"{file}: {f.where} must be a string, got {v!r}")
         return str(v)
+    if isinstance(v, h5py.Empty):
+        raise InputError(f"{file}: {f.where} is not numeric (an empty HDF5 value)")
     try:
-        a = np.asarray(v, dtype=np.float32 if f.dtype == "f4" else np.float64)
-    except (TypeError, ValueError):
+        a = np.asarray(v)
+    except (TypeError, ValueError):  # e.g. a ragged list
         raise InputError(f"{file}: {f.where} is not numeric") from None
+    # integers and floats only: a bool would read as 0/1 and a complex value would lose its
+    # imaginary part, both silently (no field of the schema stores either)
+    if a.dtype.kind in "bc":
+        what = "a real number" if f.shape in (None, ()) else "real numbers"
+        raise InputError(f"{file}: {f.where} has dtype {a.dtype}, expected {what}")
+    if a.dtype.kind not in "iuf":  # strings ("0.3" is not a number here), compounds, objects
+        raise InputError(f"{file}: {f.where} is not numeric (dtype {a.dtype})")
+    a = a.astype(np.float32 if f.dtype == "f4" else np.float64, copy=False)
     if f.shape is None:
         if a.ndim != 0 and a.size != 1:
             raise InputError(f"{file}: {f.where} must be a number, got shape {a.shape}")
@@ -333,37 +362,37 @@ def _check(f: Field, v, file: str, env: dict):
     if not f.nan and np.isnan(a).any():
         raise InputError(f"{where} contains NaN values")
     fin = a[np.isfinite(a)]
-    c = f.check
     first = lambda bad: fin[bad][0].item()
-    if c == ">0" and (fin <= 0).any():
-        raise InputError(f"{where} must be > 0, got {first(fin <= 0):g}")
-    if c == ">=0" and (fin < 0).any():
-        raise InputError(f"{where} must be >= 0, got {first(fin < 0):g}")
     unit = f" {f.unit}" if f.unit else ""
-    if c.startswith(("range:", "closed:")):
-        lo, hi = (float(x) for x in c.split(":")[1:])
-        closed = c.startswith("closed:")
-        bad = (fin < lo) | ((fin > hi) if closed else (fin >= hi))
-        if bad.any():
-            raise InputError(f"{where} = {first(bad):g}{unit} is outside [{lo:g}, {hi:g}"
-                             + ("]" if closed else ")"))
-    if c.startswith("maxabs:"):
-        lim = float(c.split(":")[1])
-        if fin.size and np.abs(fin).max() > lim:
-            raise InputError(f"{where} reaches {np.abs(fin).max():.3g} {f.unit} in magnitude, "
-                             f"beyond {lim:g} {f.unit} (a unit error or a diverged sensor)")
-    if c.startswith("in:"):
-        lo, hi = (float(x) for x in c.split(":")[1:])
-        if (fin <= lo).any():
-            raise InputError(f"{where} must be > {lo:g}, got {first(fin <= lo):g}")
-        if (fin > hi).any():
-            raise InputError(f"{where} = {first(fin > hi):g}{unit} is above {hi:g}{unit}, the "
-                             "most a push can plausibly have (a unit error?)")
-    if c == "unit":
-        n = float(np.linalg.norm(a))
-        if not abs(n - 1.0) <= UNIT_TOLERANCE:
-            raise InputError(f"{where} must be a unit vector (|d| = 1 within "
-                             f"{UNIT_TOLERANCE:g}), got |d| = {n:.4g}")
+    for c in f.check.split():
+        if c == ">0" and (fin <= 0).any():
+            raise InputError(f"{where} must be > 0, got {first(fin <= 0):g}")
+        if c == ">=0" and (fin < 0).any():
+            raise InputError(f"{where} must be >= 0, got {first(fin < 0):g}")
+        if c.startswith(("range:", "closed:")):
+            lo, hi = (float(x) for x in c.split(":")[1:])
+            closed = c.startswith("closed:")
+            bad = (fin < lo) | ((fin > hi) if closed else (fin >= hi))
+            if bad.any():
+                raise InputError(f"{where} = {first(bad):g}{unit} is outside [{lo:g}, {hi:g}"
+                                 + ("]" if closed else ")") + unit)
+        if c.startswith("maxabs:"):
+            lim = float(c.split(":")[1])
+            if fin.size and np.abs(fin).max() > lim:
+                raise InputError(f"{where} reaches {np.abs(fin).max():.3g} {f.unit} in magnitude, "
+                                 f"beyond {lim:g} {f.unit} (a unit error or a diverged sensor)")
+        if c.startswith("in:"):
+            lo, hi = (float(x) for x in c.split(":")[1:])
+            if (fin <= lo).any():
+                raise InputError(f"{where} must be > {lo:g}, got {first(fin <= lo):g}")
+            if (fin > hi).any():
+                raise InputError(f"{where} = {first(fin > hi):g}{unit} is above {hi:g}{unit}, the "
+                                 "most a push can plausibly have (a unit error?)")
+        if c == "unit":
+            n = float(np.linalg.norm(a))
+            if not abs(n - 1.0) <= UNIT_TOLERANCE:
+                raise InputError(f"{where} must be a unit vector (|d| = 1 within "
+                                 f"{UNIT_TOLERANCE:g}), got |d| = {n:.4g}")
 
 
 def _field_value(inter: Interaction, f: Field, cam: str | None):
@@ -438,10 +467,10 @@ def _blame_step_count(fld: Field, v, get, file: str, t_forces: int) -> None:
 
 def validate_interaction(inter: Interaction, name: str = "interaction") -> Interaction:
     """Check every field of an in-memory record against the schema (shapes, finiteness, physics:
-    friction > 0, |direction| = 1, >= 1 step, dt > 0, masses > 0, ...) and the cross-field rules
-    (pinhole K, rotation R_cw, z_far > z_near, at least one force reading). Returns the record
-    with every field in its schema dtype; raises :class:`InputError` naming ``name`` and the
-    field."""
+    friction > 0, |direction| = 1, >= 1 step, dt > 0, mass in MASS_RANGE kg, ...) and the
+    cross-field rules (pinhole K, rotation R_cw, z_far > z_near, at least one force reading).
+    Returns the record with every field in its schema dtype; raises :class:`InputError` naming
+    ``name`` and the field."""
     for n in CAMERA_NAMES:
         if n not in inter.cameras:
             raise InputError(f"{name}: missing group /cameras/{n}")
@@ -518,10 +547,29 @@ def write_interaction(path: str, inter: Interaction) -> str:
 _MISSING = object()
 
 
-def _read_numeric(g, key: str):
+def _check_size(shape, dtype, where: str) -> None:
+    """Refuse a dataset that declares more than :data:`MAX_DATASET_BYTES` before reading it."""
+    size = math.prod(shape) * dtype.itemsize  # Python ints: no overflow
+    if size > MAX_DATASET_BYTES:
+        raise InputError(f"{where} declares shape {tuple(shape)} ({size / 2**30:.1f} GiB), "
+                         f"more than the {MAX_DATASET_BYTES / 2**30:g} GiB a log's dataset may "
+                         "hold")
+
+
+def _lookup(g, key: str, where: str):
+    """``g.get(key)``, with a link h5py cannot follow (a soft-link loop, ...) an InputError
+    naming ``where`` (h5py raises RuntimeError, which no caller would expect)."""
+    try:
+        return g.get(key)
+    except RuntimeError as e:
+        raise InputError(f"{where}: cannot follow its HDF5 link ({e})") from None
+
+
+def _read_numeric(g, key: str, where: str):
     """A numeric dataset of group ``g`` read through h5py's low-level API (a third of the time
     of ``g.get(key)[()]``, whose Dataset object costs most of a small read), or None when
-    ``key`` is not such a dataset (missing, a group, another type: the caller's slow path)."""
+    ``key`` is not such a dataset (missing, a group, another type: the caller's slow path).
+    ``where``: the dataset as errors name it."""
     try:
         did = h5py.h5d.open(g.id, key.encode())
     except Exception:  # noqa: BLE001 - missing or not a dataset: the slow path names it
@@ -529,6 +577,7 @@ def _read_numeric(g, key: str):
     dt = did.dtype
     if dt.kind not in "biuf" or dt.subdtype is not None or did.shape is None:  # None: empty
         return None
+    _check_size(did.shape, dt, where)
     out = np.empty(did.shape, dt)
     did.read(h5py.h5s.ALL, h5py.h5s.ALL, out)
     return out if out.ndim else out[()]
@@ -542,7 +591,7 @@ def _read_field(f, fld: Field, file: str, groups: dict):
         g = f
     else:
         if fld.group not in groups:
-            groups[fld.group] = f.get(fld.group)
+            groups[fld.group] = _lookup(f, fld.group, f"{file}: {fld.group}")
         g = groups[fld.group]
     if fld.is_attr:
         v = _MISSING if g is None else g.attrs.get(fld.key, _MISSING)
@@ -550,13 +599,16 @@ def _read_field(f, fld: Field, file: str, groups: dict):
             return v
         what = f"attribute {fld.where}"
     else:
-        v = None if g is None else _read_numeric(g, fld.key)
+        where = f"{file}: {fld.where}"
+        v = None if g is None else _read_numeric(g, fld.key, where)
         if v is not None:
             return v
-        ds = None if g is None else g.get(fld.key)  # one lookup, not `in` and then `[]`
+        ds = None if g is None else _lookup(g, fld.key, where)  # one lookup, not `in`, `[]`
         if ds is not None:
             if not hasattr(ds, "shape"):
-                raise InputError(f"{file}: {fld.where} is a group, expected a dataset")
+                raise InputError(f"{where} is a group, expected a dataset")
+            if ds.shape is not None:  # None: an empty dataset (h5py.Empty), nothing to read
+                _check_size(ds.shape, ds.dtype, where)
             return ds[()]
         what = fld.where
     if not fld.required:
@@ -571,7 +623,7 @@ def _read_field(f, fld: Field, file: str, groups: dict):
 
 
 def read_interaction(path: str) -> Interaction:
-    """Read and validate one interaction file (schema versions 1 to 5). Raises
+    """Read and validate one interaction file (schema versions 1 to 6). Raises
     :class:`InputError` naming the file and the field; a truncated or corrupt HDF5 file is an
     InputError too."""
     return _with_file(path, _read_open)
@@ -591,10 +643,9 @@ def read_settings(path: str) -> str:
 
 def _with_file(path: str, fn):
     """``fn(open h5py.File, path)``, with h5py's errors turned into InputErrors naming ``path``."""
-    if not os.path.isfile(path):
-        raise InputError(f"{path}: " + ("is a folder" if os.path.isdir(path) else
-                                        "not a regular file" if os.path.exists(path) else
-                                        "no such file"))
+    why = file_problem(path)
+    if why:
+        raise InputError(f"{path}: {why}")
     try:
         if not h5py.is_hdf5(path):
             raise InputError(f"{path}: not an HDF5 file")
@@ -604,8 +655,16 @@ def _with_file(path: str, fn):
         raise
     except OSError as e:  # h5py: truncated file, bad superblock, unreadable chunk, ...
         msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        if e.errno == errno.EAGAIN or "unable to lock file" in msg:
+            # HDF5's file lock: another process has it open for writing, the file may well be
+            # intact (calling it corrupt could get it deleted)
+            raise InputError(f"{path}: locked by another process (still being written?); "
+                             "try again once it is closed") from None
         raise InputError(f"{path}: truncated or corrupt HDF5 file ({msg})") from None
-    except (KeyError, TypeError, ValueError, AttributeError) as e:  # a layout h5py balks at
+    except MemoryError as e:  # a safety net: declared sizes are checked (MAX_DATASET_BYTES)
+        raise InputError(f"{path}: not enough memory to read it ({e})") from None
+    # a layout h5py balks at (RuntimeError: e.g. a link it cannot follow, outside _lookup)
+    except (KeyError, TypeError, ValueError, AttributeError, RuntimeError) as e:
         msg = f"{type(e).__name__}: {e}".splitlines()[0]
         raise InputError(f"{path}: unexpected HDF5 layout ({msg})") from None
 
@@ -621,13 +680,20 @@ def _read_open(f, path: str) -> Interaction:
 
 
 def _check_version(f, path: str) -> None:
+    """Refuse a file whose ``/.schema_version`` is missing, not an integer or not one of
+    :data:`READABLE_VERSIONS`."""
     ver = f.attrs.get("schema_version")
     if ver is None:
         raise InputError(f"{path}: missing attribute schema_version")
-    try:
-        ver = int(np.asarray(ver).reshape(()))
-    except (TypeError, ValueError):
-        raise InputError(f"{path}: schema_version {ver!r} is not an integer") from None
+    # every version wrote a Python int (an int64 attribute); any integer type is read, and an
+    # integral float (6.0, from a tool that stores numbers as doubles), but not 6.5, "6" or True
+    a = np.asarray(ver)
+    x = a.reshape(()).item() if a.size == 1 else None
+    if a.dtype.kind not in "iuf" or x is None or not math.isfinite(x) or x != int(x):
+        what = {"b": " (a bool)", "U": " (a string)", "S": " (a string)"}.get(a.dtype.kind, "")
+        shown = a.tolist() if a.dtype.kind in "biufUS" else ver  # plain Python, not np.str_()
+        raise InputError(f"{path}: schema_version {shown!r} is not an integer{what}")
+    ver = int(x)
     if ver not in READABLE_VERSIONS:
         raise InputError(f"{path}: schema_version {ver} is not supported "
                          f"(expected one of {', '.join(map(str, READABLE_VERSIONS))})")

@@ -47,7 +47,7 @@ from vtcm_jax.filter.estimator import estimate_batch, models_from_logs
 from vtcm_jax.io import slab as io_slab
 from vtcm_jax.io.clouds import pad_clouds, unit_warning, validate_cloud
 from vtcm_jax.io.files import check_output_file, write_json_atomic
-from vtcm_jax.io.logs import read_interaction
+from vtcm_jax.io.logs import MAX_DATASET_BYTES, read_interaction
 from vtcm_jax.io.priors import Prior
 from vtcm_jax.shape import fit_superquadrics
 from vtcm_jax.shape.segmentation import object_cloud
@@ -497,11 +497,12 @@ def _read_into(path: str, slab, slot: int):
 
 
 def _vision_shape(path: str):
-    """``(T, H W)`` of a log's observation images (what a slab row holds), or None."""
+    """``(T, H W)`` of a log's observation images (what a slab row holds), or None (also for
+    a declared size the reader would refuse: no slab is reserved for it)."""
     try:
         with h5py.File(path, "r") as f:
             T, H, W = f["/steps/images"].shape
-        return T, H * W
+        return (T, H * W) if T * H * W * 4 <= MAX_DATASET_BYTES else None
     except Exception:  # noqa: BLE001 - any unreadable log: no slab, _read_checked reports it
         return None
 
