@@ -19,6 +19,7 @@ from vtcm_jax.io.clouds import EXTENT_RANGE as EXTENT_RANGE
 from vtcm_jax.io.clouds import MAX_COORD as MAX_COORD
 from vtcm_jax.io.clouds import MESH_SAMPLES as MESH_SAMPLES
 from vtcm_jax.io.clouds import MIN_POINTS as MIN_POINTS
+from vtcm_jax.io.clouds import RANK_PROBLEMS as RANK_PROBLEMS
 from vtcm_jax.io.clouds import SUBSAMPLE_SEED as SUBSAMPLE_SEED
 from vtcm_jax.io.clouds import depth_to_points as depth_to_points
 from vtcm_jax.io.clouds import fuse_views as fuse_views
@@ -26,6 +27,7 @@ from vtcm_jax.io.clouds import has_cloud_suffix as has_cloud_suffix
 from vtcm_jax.io.clouds import is_cloud_file as is_cloud_file
 from vtcm_jax.io.clouds import load_cloud as load_cloud
 from vtcm_jax.io.clouds import pad_clouds as pad_clouds
+from vtcm_jax.io.clouds import rank_codes as rank_codes
 from vtcm_jax.io.clouds import remove_table as remove_table
 from vtcm_jax.io.clouds import subsample as subsample
 from vtcm_jax.io.clouds import subsample_keys as subsample_keys

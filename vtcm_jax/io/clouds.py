@@ -70,15 +70,26 @@ def validate_cloud(points, *, name: str = "points", min_points: int = MIN_POINTS
     if far > MAX_COORD:
         raise InputError(f"{name}: a coordinate of {far:.3g} m, beyond the {MAX_COORD:.0e} m "
                          "of any scene in metres (another unit, or garbage?)")
-    c = a - a.mean(0)
-    sv = np.linalg.svd(c, compute_uv=False)
-    if sv[0] <= 0:
-        raise InputError(f"{name}: all points coincide")
-    rel = sv / sv[0]
-    for k, what in ((1, "a line"), (2, "a plane")):
-        if rel[k] < 1e-6:
-            raise InputError(f"{name}: all points lie on {what}" + _stray_note(a))
+    code = int(rank_codes(np.linalg.svd(a - a.mean(0), compute_uv=False), np.linalg.norm(a)))
+    if code:
+        raise InputError(f"{name}: {RANK_PROBLEMS[code]}" + ("" if code == 1 else
+                                                             _stray_note(a)))
     return a.astype(dtype)
+
+
+RANK_PROBLEMS = ("", "all points coincide", "all points lie on a line", "all points lie on a plane")
+
+
+def rank_codes(sv, norm=0.0) -> np.ndarray:
+    """For clouds whose centred coordinates have singular values ``sv [..., 3]`` (descending):
+    0 for a solid cloud, else the index of its problem in :data:`RANK_PROBLEMS` (``[...]``).
+    ``norm [...]``: the norm of each cloud's raw coordinates, m; a spread below 1e-9 of it is
+    the rounding of the centring, so the points coincide."""
+    sv = np.asarray(sv, np.float64)
+    top = sv[..., 0]
+    rel = sv / np.where(top > 0, top, 1.0)[..., None]
+    return np.select([top <= 1e-9 * np.asarray(norm), rel[..., 1] < 1e-6, rel[..., 2] < 1e-6],
+                     [1, 2, 3], 0)
 
 
 def _stray_note(a: np.ndarray) -> str:

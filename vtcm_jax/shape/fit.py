@@ -29,7 +29,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vtcm_jax.errors import InputError
-from vtcm_jax.io.clouds import subsample, validate_cloud
+from vtcm_jax.io.clouds import RANK_PROBLEMS, rank_codes, subsample, validate_cloud
 from vtcm_jax.shape.ems import (
     MAX_POINTS,
     MIN_POINTS,
@@ -336,6 +336,15 @@ def _checked_batch(points, mask):
         i = int(np.argmax(counts < MIN_POINTS))
         raise InputError(f"points: cloud {i} has {int(counts[i])} valid points, "
                          f"need >= {MIN_POINTS}")
+    # validate_cloud's rank test, for every cloud at once: the singular values of each centred
+    # cloud from its 3 x 3 scatter matrix (a degenerate cloud would fit as a zero-size shape)
+    raw = np.where(msk[..., None], pts, 0.0)
+    c = np.where(msk[..., None], raw - raw.sum(1, keepdims=True) / counts[:, None, None], 0.0)
+    sv = np.sqrt(np.clip(np.linalg.eigvalsh(np.einsum("bni,bnj->bij", c, c)), 0.0, None))
+    codes = rank_codes(sv[:, ::-1], np.linalg.norm(raw.reshape(len(raw), -1), axis=1))
+    if codes.any():
+        i = int(np.argmax(codes > 0))
+        raise InputError(f"points: cloud {i}: {RANK_PROBLEMS[codes[i]]}")
     return pts, msk
 
 
