@@ -196,3 +196,34 @@ def test_observations_from_logs_mask_each_log_and_do_not_recompile():
     for d in (False, True):
         E.observations_from_logs(logs(7), on_device=d, more_occluded=more)
     assert (E._occlusion_masks._cache_size(), E._unoccluded._cache_size()) == n0
+
+
+def test_batch_mismatches_are_named_before_vmap():
+    """Keys, priors or models of another batch size, an unsplit key or a single interaction's
+    observations: one InputError naming the argument, raised while tracing (shapes only)."""
+    from vtcm_jax.errors import InputError
+
+    model, obs, truth = S.make_interactions(jax.random.PRNGKey(3), 2, steps=4, n_points=64)
+    prior = S.priors(truth.poses[:, 0], jnp.full(2, 0.5), jnp.full(2, 0.0625))
+    opts = F.FilterOptions(n_sigma=8)
+    call = lambda **kw: E.estimate_batch(
+        kw.get("prior", prior), kw.get("obs", obs), kw.get("model", model),
+        F.default_params(), keys=kw.get("keys", jax.random.split(jax.random.PRNGKey(0), 2)),
+        options=opts)
+    res = call()
+    assert res.means.shape == (2, 5, 4) and np.isfinite(np.asarray(res.means)).all()
+    three = jax.tree.map(lambda a: jnp.concatenate([a, a[:1]]), prior)
+    cases = [
+        (dict(keys=jax.random.split(jax.random.PRNGKey(0), 3)), r"keys: expected one PRNG key "
+         r"per interaction \(2, e.g. jax.random.split\(key, 2\)\), got shape \(3, 2\)"),
+        (dict(keys=jax.random.PRNGKey(0)), r"keys: .* got shape \(2,\)"),
+        (dict(prior=three), r"prior.mean: expected leading shape \(2, 4\)"),
+        (dict(model=model._replace(pose0=model.pose0[:1])), r"model.pose0: expected a leading "
+         r"batch axis of 2, got shape \(1, 3\)"),
+        (dict(obs=jax.tree.map(lambda a: a[0], obs)), r"obs.vision: expected \[B, T, H W\]"),
+        (dict(model=model._replace(pusher=model.pusher[:, :-1])),
+         r"model.pusher: expected leading shape \(2, 5\)"),
+    ]
+    for kw, msg in cases:
+        with pytest.raises(InputError, match=msg):
+            call(**kw)

@@ -212,7 +212,12 @@ def estimate_batch(
     """Filter a batch of interactions (leading axis of every argument but ``params``) in one
     compiled call. A second call with new values of the same shapes does not recompile. Inside
     other traced code use the pure :func:`vtcm_jax.filter.dual.run_batch` with :func:`process`
-    and :func:`observe`."""
+    and :func:`observe`.
+
+    Shapes are checked (InputError naming the argument); values are not (it is compiled):
+    build priors with :func:`vtcm_jax.filter.make_priors`, which checks them, and read the
+    result's ``health`` (non-finite weights, fallbacks) for what went wrong in a run."""
+    _check_batch(prior, obs, model, keys)
     return F.run_batch(
         prior,
         obs,
@@ -223,3 +228,31 @@ def estimate_batch(
         observe_fn=observe,
         options=options,
     )
+
+
+def _check_batch(prior: F.Belief, obs: F.Observations, model: InteractionModel, keys) -> None:
+    """:func:`estimate_batch`'s arguments share one batch size B and one step count T (shapes
+    only: runs while tracing, so a mismatch is named here, not deep inside ``vmap``)."""
+    shape = lambda a: tuple(np.shape(a))
+    v = shape(obs.vision)
+    if len(v) != 3:
+        raise InputError(f"obs.vision: expected [B, T, H W] (a batch of interactions), got {v}")
+    B, T = v[:2]
+    want = {"prior.mean": (shape(prior.mean), (B, 4)), "prior.cov": (shape(prior.cov), (B, 4, 4)),
+            "obs.touch": (shape(obs.touch)[:2], (B, T)),
+            "obs.touch_valid": (shape(obs.touch_valid)[:2], (B, T)),
+            "obs.vision_valid": (shape(obs.vision_valid)[:2], (B, T)),
+            "model.pusher": (shape(model.pusher)[:2], (B, T + 1))}
+    for name, (got, expect) in want.items():
+        if got != expect:
+            raise InputError(f"{name}: expected leading shape {expect} (B = {B} interactions of "
+                             f"T = {T} steps, from obs.vision), got {got}")
+    for path, leaf in jax.tree_util.tree_leaves_with_path(model._replace(soft=None)):
+        if not shape(leaf) or shape(leaf)[0] != B:
+            raise InputError(f"model{jax.tree_util.keystr(path)}: expected a leading batch axis "
+                             f"of {B}, got shape {shape(leaf)}")
+    k = shape(keys)
+    typed = jax.dtypes.issubdtype(getattr(keys, "dtype", np.uint32), jax.dtypes.prng_key)
+    if not k or k[0] != B or (not typed and len(k) != 2):
+        raise InputError(f"keys: expected one PRNG key per interaction ({B}, e.g. "
+                         f"jax.random.split(key, {B})), got shape {k}")
