@@ -176,12 +176,22 @@ def test_shared_length_option_ties_scales():
     assert np.isfinite(float(cmgp.log_marginal_likelihood(m)))
 
 
+_BOX = np.array([0.1, 0.1, 0.03, 0.02, 0.02])  # a valid shape row: exponents 0.1, semi-axes m
+
+
 @pytest.mark.parametrize("X,y,msg", [
     (np.zeros((3, 4)), np.ones(3), "X: expected shape"),
-    (np.zeros((3, 5)), np.ones(2), "y: expected shape"),
+    (np.tile(_BOX, (3, 1)), np.ones(2), "y: expected shape"),
     (np.full((2, 5), np.nan), np.ones(2), "X: contains NaN"),
-    (np.zeros((2, 5)), np.array([0.3, -0.1]), "y: masses must be > 0"),
-    (np.zeros((70, 5)), np.ones(70), "capacity"),
+    (np.tile(_BOX, (2, 1)), np.array([0.3, -0.1]), r"y \(masses, kg\) must be > 0, got -0.1"),
+    (np.tile(_BOX, (2, 1)), np.array([300.0, 120.0]),  # grams: a confident, wrong prior
+     r"y = 300 kg is outside \(0, 100\] kg \(is it in grams\?\)"),
+    (np.r_[[_BOX], [[5.0, 1.0, 0.03, 0.02, 0.02]]], np.ones(2),
+     r"X's exponents \(columns 1-2\) must be in \[0.1, 2\], got 5"),
+    (np.r_[[_BOX], [[1.0, 1.0, -0.03, 0.02, 0.02]]], np.ones(2),
+     r"X's semi-axes \(columns 3-5\) must be in \(0, 2\] m, got -0.03$"),
+    (np.r_[[_BOX], [[1.0, 1.0, 30.0, 20.0, 20.0]]], np.ones(2), "in millimetres"),
+    (np.tile(_BOX, (70, 1)), np.ones(70), "capacity"),
 ])
 def test_fit_rejects_bad_input(X, y, msg):
     with pytest.raises(InputError, match=msg):
@@ -194,6 +204,11 @@ def test_predict_rejects_bad_input():
         cmgp.predict(m, np.zeros((3, 4)))
     with pytest.raises(InputError, match="NaN"):
         cmgp.predict(m, np.full((1, 5), np.nan))
+    with pytest.raises(InputError, match="Xq's semi-axes"):
+        cmgp.predict(m, [1.0, 1.0, 0.0, 0.02, 0.02])
+    with pytest.raises(InputError, match="x's exponents"):
+        cmgp.add(m, [0.0, 1.0, 0.03, 0.02, 0.02], 0.3)
+    cmgp.predict(m, [1.0, 1.0, 3.0, 0.02, 0.02])  # big but valid: far from the data, predicted
 
 
 def test_one_object_keeps_default_hyperparameters_closed_form():

@@ -12,8 +12,12 @@ To change the kernel, edit ``_kernel`` in :mod:`vtcm_jax.cmgp.gp` (one place).
 
 from vtcm_jax.cmgp import api as api
 from vtcm_jax.cmgp import gp as gp
+from vtcm_jax.cmgp.api import AXIS_MAX as AXIS_MAX
+from vtcm_jax.cmgp.api import MASS_RANGE as MASS_RANGE
 from vtcm_jax.cmgp.api import MODELS as MODELS
 from vtcm_jax.cmgp.api import add as add
+from vtcm_jax.cmgp.api import check_masses as check_masses
+from vtcm_jax.cmgp.api import check_shapes as check_shapes
 from vtcm_jax.cmgp.api import fit as fit
 from vtcm_jax.cmgp.api import log_marginal_likelihood as log_marginal_likelihood
 from vtcm_jax.cmgp.api import predict as predict

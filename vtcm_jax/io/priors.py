@@ -14,7 +14,7 @@ import numpy as np
 
 from vtcm_jax import cmgp
 from vtcm_jax.errors import InputError
-from vtcm_jax.geometry.superquadric import EPS_MAX, EPS_MIN, canonical
+from vtcm_jax.geometry.superquadric import canonical
 from vtcm_jax.io.files import file_problem, write_json_atomic
 from vtcm_jax.util.padding import capacity
 
@@ -71,17 +71,15 @@ def save_gp_dataset(path: str, X, y, *, extra: dict | None = None) -> None:
     write_json_atomic(path, doc)
 
 
-MASS_RANGE = (0.001, 100.0)
-"""kg, the masses a prior may give: from a gram (the object specs' least) to what a tabletop
-pusher could move (100 kg needs 300 N at friction 0.3); beyond it the file is in other units."""
+MASS_RANGE = cmgp.MASS_RANGE  # kg (see there): the logs' masses are checked against it too
 
 
-def _check_mass(path: str, what: str, v) -> None:
-    lo, hi = MASS_RANGE
-    bad = (np.asarray(v) < lo) | (np.asarray(v) > hi)
-    if bad.any():
-        raise InputError(f"--prior: {path}: {what} = {float(np.asarray(v)[bad].flat[0]):g} kg is "
-                         f"outside [{lo:g}, {hi:g}] kg (is it in grams?)")
+def _checked(path: str, fn, *args, **kw):
+    """``fn(*args, **kw)`` (a cmgp check), its InputError prefixed with the --prior file."""
+    try:
+        return fn(*args, **kw)
+    except InputError as e:
+        raise InputError(f"--prior: {path}: {e}") from None
 
 
 def load_prior(spec: str, *, default_gp: str) -> Prior:
@@ -121,8 +119,8 @@ def load_prior(spec: str, *, default_gp: str) -> Prior:
             ) from None
         if not (np.isfinite(mean) and np.isfinite(std) and mean > 0 and std > 0):
             raise InputError(f"--prior: {path}: mass_mean and mass_std must be > 0")
-        _check_mass(path, "mass_mean", mean)
-        _check_mass(path, "mass_std", std)
+        _checked(path, cmgp.check_masses, mean, "mass_mean", least=MASS_RANGE[0])
+        _checked(path, cmgp.check_masses, std, "mass_std", least=MASS_RANGE[0])
         return Prior("fixed", mean, std**2, **src)
     if "X" in doc and "y" in doc:
         try:
@@ -140,17 +138,7 @@ def load_prior(spec: str, *, default_gp: str) -> Prior:
                              f"{list(X.shape)} and y {list(y.shape)}")
         if not (np.all(np.isfinite(X)) and np.all(np.isfinite(y))):
             raise InputError(f"--prior: {path}: X and y must be finite")
-        if np.any(y <= 0):
-            raise InputError(f"--prior: {path}: y (masses, kg) must be > 0, got "
-                             f"{float(y[y <= 0][0]):g}")
-        _check_mass(path, "y", y)
-        eps = X[:, :2]
-        if np.any(eps < EPS_MIN) or np.any(eps > EPS_MAX):
-            raise InputError(f"--prior: {path}: X's exponents (columns 1-2) must be in "
-                             f"[{EPS_MIN:g}, {EPS_MAX:g}], got "
-                             f"{float(eps[(eps < EPS_MIN) | (eps > EPS_MAX)][0]):g}")
-        if np.any(X[:, 2:] <= 0) or np.any(X[:, 2:] > 2.0):
-            raise InputError(f"--prior: {path}: X's semi-axes (columns 3-5) must be in (0, 2] "
-                             "m (is the dataset in millimetres?)")
+        _checked(path, cmgp.check_masses, y, "y")  # estimates: below a gram is possible
+        _checked(path, cmgp.check_shapes, X, "X")
         return Prior("cm", data=(X, y), gp_model=model, **src)
     raise InputError(f"--prior: {path}: expected mass_mean/mass_std or X/y fields")
