@@ -163,6 +163,8 @@ LOG_CASES = [
     ("mass-negative", _attr("object", "mass", -0.3), "/object.mass must be > 0"),
     ("mass-zero", _attr("object", "mass", 0.0), "/object.mass must be > 0"),
     ("speed-negative", _attr("push", "speed", -0.025), "/push.speed must be > 0"),
+    ("speed-not-the-paths", _attr("push", "speed", 2.0),  # 80x the logged pusher's 25 mm/s
+     "/steps/pusher moves at 0.025 m/s (median), but /push.speed is 2 m/s"),
     ("forces-1e30", _h5(lambda f: f["steps/forces"].__setitem__(
         Ellipsis, f["steps/forces"][()] * 1e30)), "beyond 10000 N"),
     ("pusher-shape", _set("steps/pusher", np.zeros((3, 3))), "/steps/pusher has shape (3, 3)"),

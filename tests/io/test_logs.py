@@ -25,7 +25,12 @@ def _inter(T=7, rng=None):
         cameras=cams, view_depth=f(3, 120, 160), cloud=f(50, 3), contact=f(2),
         direction=np.array([1.0, 0.0], np.float32), speed=0.025, duration=T * 0.1, dt=0.1,
         images=f(T, 64, 64), forces=f(T, 2), time=((np.arange(T) + 1) * 0.1).astype(np.float32),
-        pusher=f(T + 1, 3), pusher_radius=0.008)
+        pusher=_path(T, 0.025, 0.1, f(3)), pusher_radius=0.008)
+
+
+def _path(T, speed, dt, start):
+    """A pusher path ``[T+1, 3]`` moving at ``speed`` (m/s) along x from ``start``."""
+    return (start + np.outer(np.arange(T + 1) * speed * dt, [1.0, 0.0, 0.0])).astype(np.float32)
 
 
 def test_round_trip(tmp_path):

@@ -59,6 +59,7 @@ from vtcm_jax.io.logs import ROBOT_JOINTS as ROBOT_JOINTS
 from vtcm_jax.io.logs import ROBOTS as ROBOTS
 from vtcm_jax.io.logs import SCHEMA_VERSION as SCHEMA_VERSION
 from vtcm_jax.io.logs import SIMULATORS as SIMULATORS
+from vtcm_jax.io.logs import SPEED_TOLERANCE as SPEED_TOLERANCE
 from vtcm_jax.io.logs import TIME_TOLERANCE as TIME_TOLERANCE
 from vtcm_jax.io.logs import UNIT_TOLERANCE as UNIT_TOLERANCE
 from vtcm_jax.io.logs import CameraRecord as CameraRecord

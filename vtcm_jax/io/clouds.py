@@ -83,12 +83,12 @@ RANK_PROBLEMS = ("", "all points coincide", "all points lie on a line", "all poi
 def rank_codes(sv, norm=0.0) -> np.ndarray:
     """For clouds whose centred coordinates have singular values ``sv [..., 3]`` (descending):
     0 for a solid cloud, else the index of its problem in :data:`RANK_PROBLEMS` (``[...]``).
-    ``norm [...]``: the norm of each cloud's raw coordinates, m; a spread below 1e-9 of it is
+    ``norm [...]``: the norm of each cloud's raw coordinates, m; a spread below 1e-13 of it is
     the rounding of the centring, so the points coincide."""
     sv = np.asarray(sv, np.float64)
     top = sv[..., 0]
     rel = sv / np.where(top > 0, top, 1.0)[..., None]
-    return np.select([top <= 1e-9 * np.asarray(norm), rel[..., 1] < 1e-6, rel[..., 2] < 1e-6],
+    return np.select([top <= 1e-13 * np.asarray(norm), rel[..., 1] < 1e-6, rel[..., 2] < 1e-6],
                      [1, 2, 3], 0)
 
 

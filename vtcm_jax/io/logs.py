@@ -77,6 +77,10 @@ MAX_FRICTION = 3.0
 MAX_SPEED = 2.0  # m/s
 MAX_DT = 1.0  # s
 TIME_TOLERANCE = 0.05  # relative: the time stamps' median spacing must match dt within it
+# factor: the logged pusher path's median speed must lie within [1/F, F] x /push.speed. The
+# filter's push model moves the pusher at that speed; MJX and robot pads track it within a few
+# per cent, so a factor of 2 only catches another unit or another push's attribute
+SPEED_TOLERANCE = 2.0
 # The most one dataset may declare, checked before it is read: a chunked dataset can declare
 # any shape in a small file, and reading it would allocate that much. A real log is far below:
 # a 64 x 64 float32 image is 16 KiB a step, so 2 GiB holds 131072 steps (3.6 h at 0.1 s).
@@ -515,6 +519,11 @@ def _cross_checks(inter: Interaction, file: str) -> None:
         if abs(np.median(gap) - inter.dt) > TIME_TOLERANCE * inter.dt:
             raise InputError(f"{file}: /steps/time is {np.median(gap):.4g} s apart, but /push.dt "
                              f"is {inter.dt:.4g} s")
+    step = np.linalg.norm(np.diff(np.asarray(inter.pusher, np.float64), axis=0), axis=1)
+    v = float(np.median(step)) / inter.dt if step.size else inter.speed
+    if not inter.speed / SPEED_TOLERANCE <= v <= inter.speed * SPEED_TOLERANCE:
+        raise InputError(f"{file}: /steps/pusher moves at {v:.4g} m/s (median), but /push.speed "
+                         f"is {inter.speed:.4g} m/s (more than {SPEED_TOLERANCE:g}x apart)")
     if np.isnan(np.asarray(inter.forces)).any(axis=1).all():
         raise InputError(f"{file}: /steps/forces: every reading is NaN (mass is unobservable)")
 
