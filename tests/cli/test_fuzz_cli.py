@@ -394,13 +394,15 @@ def test_resume_same_settings_skips_and_force_recomputes(pool, tmp_path, capsys)
     _, paths, _ = pool
     out = _copy_done(pool, tmp_path)
     rc, stdout, _ = _run(capsys, ["estimate", *paths[:2], "--out", str(out), *FAST])
-    assert rc == 0 and "2 interactions estimated" in stdout
+    assert rc == 0 and "2 interactions estimated, 0 failed" in stdout
+    assert "(2 kept from the earlier run in it)" in stdout  # nothing recomputed, and it says so
     assert out.read_text() == pool[2].read_text()
-    rc, _, err = _run(capsys, ["estimate", *paths[:2], "--out", str(out), *FAST, "--seed", "3",
+    rc, stdout, err = _run(capsys, ["estimate", *paths[:2], "--out", str(out), *FAST, "--seed", "3",
                                "--force"])
     assert rc == 0, err
     doc = json.loads(out.read_text())
     assert doc["settings"]["seed"] == 3 and set(doc["results"]) == {"box-0", "box-1"}
+    assert "kept" not in stdout
     old = json.loads(pool[2].read_text())["results"]["box-0"]["mass_trajectory"]
     assert doc["results"]["box-0"]["mass_trajectory"] != old  # other seed, other draws
 

@@ -153,7 +153,10 @@ def run(args) -> int:
 
     bars = []
 
+    kept = []
+
     def on_start(total, done):  # after the checks: a bad --out never shows a bar
+        kept.append(done)
         desc = "estimate (the first chunk compiles)" if total > done else "estimate"
         bars.append(progress_bar(total=total, initial=done, desc=desc, unit="log"))
 
@@ -184,7 +187,8 @@ def run(args) -> int:
     if timings is not None:
         print(_timings_line(timings, setup, _since_process_start()), file=sys.stderr)
     res = doc["results"]
-    print(f"{len(res)} interactions estimated, {len(failed)} failed -> {args.out}")
+    again = f" ({kept[0]} kept from the earlier run in it)" if kept and kept[0] else ""
+    print(f"{len(res)} interactions estimated, {len(failed)} failed -> {args.out}{again}")
     gts = [(r["mass_mean"], r["gt_mass"]) for r in res.values() if "gt_mass" in r]
     if gts:
 
