@@ -112,6 +112,9 @@ def _spec(**obj):
     (dict(shape={"type": "cylinder", "radius": 0.0002, "half_height": 0.01}),
      "objects[1].shape: semi-axes"),
     (dict(mass=0.0005), "objects[1].mass: 0.0005 kg is below 0.001 kg"),
+    # a 1 g needle on ice: 0.098 mN, under the FT 300-S's 10 mN step (sensors.FT300_LSB)
+    (dict(mass=0.001, friction=0.01), "objects[1]: sliding force friction x mass x g = 0.098 "
+     "mN is below the force sensor's 10 mN step"),
     # friction x mass x g = 0.3 x 50 x 9.81 = 147 N: the pad's servo would sink 7 mm
     (dict(mass=50.0), "objects[1]: sliding force friction x mass x g = 147 N is above the 30 N"),
 ])
@@ -168,3 +171,9 @@ def test_flat_mesh_file_is_rejected_naming_the_field(tmp_path):
     spec = {"objects": [{"name": "a", "shape": {"type": "mesh", "path": "flat.obj"}, "mass": 0.3}]}
     with pytest.raises(InputError, match=r"objects\[0\]\.shape\.path: .*flat"):
         O.parse_spec(spec, str(tmp_path))
+
+
+def test_force_floor_is_the_sensor_step():
+    from vtcm_jax.sim import sensors
+
+    assert O.FORCE_MIN == sensors.FT300_LSB

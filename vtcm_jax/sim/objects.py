@@ -334,7 +334,10 @@ SIZE_RANGE = (0.005, 0.15)
 """m, the semi-axes a spec may give (1 to 30 cm across): the 64 x 64 observation camera sees
 22 cm at the object (3.4 mm a pixel) and the initial views about 50 cm."""
 MASS_MIN = 0.001
-"""kg: below a gram the sliding force (3 mN at friction 0.3) is under the FT 300-S's 10 mN step."""
+"""kg: a gram, the least mass a spec may give (the priors' and logs' least too)."""
+FORCE_MIN = 0.01
+"""N, the least sliding force ``friction m g`` a spec may ask for: the FT 300-S's 10 mN step
+(:data:`vtcm_jax.sim.sensors.FT300_LSB`); below it the pushes say nothing about the mass."""
 FORCE_MAX = 30.0
 """N, the largest sliding force ``friction m g`` a spec may ask for: the pad's position servo
 (:data:`vtcm_jax.sim.scene.KP`, 20 kN/m) lags 1.5 mm behind its path there; beyond it the pad
@@ -356,6 +359,10 @@ def _check_physical(spec: ObjectSpec, w: str):
         raise InputError(f"{w}.mass: {spec.mass:g} kg is below {MASS_MIN:g} kg: its sliding "
                          "force would be under the force sensor's resolution")
     f = spec.friction * spec.mass * 9.81
+    if f < FORCE_MIN:
+        raise InputError(f"{w}: sliding force friction x mass x g = {f * 1e3:.2g} mN is below "
+                         f"the force sensor's {FORCE_MIN * 1e3:g} mN step: the pushes would say "
+                         "nothing about its mass")
     if f > FORCE_MAX:
         raise InputError(f"{w}: sliding force friction x mass x g = {f:.0f} N is above the "
                          f"{FORCE_MAX:g} N the pusher can apply without sinking into the object")
