@@ -210,8 +210,7 @@ def test_batch_mismatches_are_named_before_vmap():
         kw.get("prior", prior), kw.get("obs", obs), kw.get("model", model),
         F.default_params(), keys=kw.get("keys", jax.random.split(jax.random.PRNGKey(0), 2)),
         options=opts)
-    res = call()
-    assert res.means.shape == (2, 5, 4) and np.isfinite(np.asarray(res.means)).all()
+    # (valid batches pass the check: the `runs` fixture's calls)
     three = jax.tree.map(lambda a: jnp.concatenate([a, a[:1]]), prior)
     cases = [
         (dict(keys=jax.random.split(jax.random.PRNGKey(0), 3)), r"keys: expected one PRNG key "

@@ -235,7 +235,7 @@ def test_bad_options_and_batches_raise(dataset):
     with pytest.raises(InputError, match="BxNx3"):
         shape.fit_superquadrics(clouds[0])
     # degenerate clouds under the mask (the single-cloud call's rank test, batched): one point
-    # repeated, integer coordinates in metres (all 0), a line, a plane; padding does not count
+    # repeated, integer coordinates in metres (all 0), a line, a plane
     line = np.linspace(0, 0.05, clouds.shape[1])[:, None] * [1.0, 0.5, 0.2]
     flat = clouds[1].copy()
     flat[:, 2] = 0.02
@@ -244,11 +244,7 @@ def test_bad_options_and_batches_raise(dataset):
                            (flat, "lie on a plane", 1)):
         with pytest.raises(InputError, match=f"cloud {b}: all points {what}"):
             shape.fit_superquadrics(np.stack([clouds[0], cloud]))
-    padded = np.stack([clouds[0], clouds[1]])
-    padded[1, 200:] = 0.0  # padding rows at the origin, masked out
-    mask = np.ones(padded.shape[:2], bool)
-    mask[1, 200:] = False
-    shape.fit_superquadrics(padded[:, :260], mask[:, :260])  # solid under the mask: no error
+    # (padding is not counted: the `batched` fixture's cloud 1 is padded with garbage, masked)
 
 
 def test_nan_rows_are_dropped_with_a_warning(dataset, batched):
