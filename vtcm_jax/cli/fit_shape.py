@@ -102,8 +102,9 @@ def run(args) -> int:
                              f"it with --batch {args.file}")
         pts = _load(args.file)
         d = shape.fit_to_dict(shape.fit_superquadric(pts, **kw))
-        if _nonfinite(d):
-            raise InputError(f"{args.file}: {_nonfinite(d)}")
+        why = _nonfinite(d)
+        if why:
+            raise InputError(f"{args.file}: {why}")
         print(json.dumps({"file": args.file, **d}) if args.json else _summary(args.file, d))
         return 0
     return _run_batch(args.batch, kw, args.json)

@@ -40,7 +40,7 @@ interrupted write leaves no file. :func:`read_interaction` checks every field an
 OSError inside h5py), a file locked by a process writing it, a link that cannot be followed and a
 dataset declaring more than :data:`MAX_DATASET_BYTES` are reported the same way. Numeric fields
 take integers or floats (not bools or complex numbers); masses must lie in
-:data:`vtcm_jax.io.priors.MASS_RANGE`.
+:data:`vtcm_jax.cmgp.MASS_RANGE`.
 
 """
 
@@ -53,10 +53,10 @@ from typing import Any, NamedTuple
 import h5py
 import numpy as np
 
+from vtcm_jax.cmgp.api import MASS_RANGE
 from vtcm_jax.errors import InputError
 from vtcm_jax.geometry.camera import make_camera
 from vtcm_jax.io.files import atomic_write, file_problem
-from vtcm_jax.io.priors import MASS_RANGE
 
 SCHEMA_VERSION = 6
 READABLE_VERSIONS = (1, 2, 3, 4, 5, 6)
