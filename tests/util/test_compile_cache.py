@@ -105,3 +105,27 @@ def test_without_enable_it_is_jax_jit():
     f(*_args(), scale=2.0)
     f(*_args(), scale=2.0)
     assert len(TRACES) == 1 and isinstance(f.jitted, type(jax.jit(local)))
+
+
+def test_source_digest_covers_every_module_of_the_package(tmp_path, monkeypatch):
+    """A stored program must not outlive an edit anywhere in the package (a stale loop program
+    once ran after an edit outside util/): editing a module of another subpackage, or adding
+    one, changes the digest; editing a non-Python file does not."""
+    import shutil
+
+    import vtcm_jax
+
+    copy = tmp_path / "vtcm_jax"
+    shutil.copytree(os.path.dirname(vtcm_jax.__file__), copy,
+                    ignore=shutil.ignore_patterns("__pycache__"))
+    monkeypatch.setattr(compile_cache, "_package_root", lambda: str(copy))
+    digest = compile_cache._source_digest.__wrapped__  # uncached
+    seen = {digest()}
+    (copy / "py.typed").write_text("edited")
+    assert digest() in seen
+    lifelong = copy / "loop" / "lifelong.py"
+    lifelong.write_text(lifelong.read_text() + "\n# an edit\n")
+    seen.add(digest())
+    (copy / "render" / "new_module.py").write_text("X = 1\n")
+    seen.add(digest())
+    assert len(seen) == 3

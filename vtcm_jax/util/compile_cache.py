@@ -82,10 +82,16 @@ def disable_programs() -> None:
     _PROGRAMS = None
 
 
+def _package_root() -> str:
+    """The ``vtcm_jax`` folder (this module lives in its ``util/``)."""
+    return os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
 @functools.cache
 def _source_digest() -> str:
-    """sha256 of this package's Python source: a stored program is only used by the same code."""
-    root = os.path.dirname(os.path.abspath(__file__))
+    """sha256 of the whole package's Python source (every module under ``vtcm_jax/``, not this
+    folder alone): a stored program is only used by the same code."""
+    root = _package_root()
     h = hashlib.sha256()
     for dirpath, dirnames, files in sorted(os.walk(root)):
         dirnames.sort()
