@@ -19,7 +19,10 @@ with the chosen (or the library's default) rule.
     python benchmarks/cross_modal.py --sets paper30,household --seeds 0,1,2,3,4 \
         --sweep-seeds 100,101 --out /tmp/vtcm-bench/cross_modal
 
-Writes ``cross_modal.json`` and ``cross_modal.md`` to ``--out`` (outside the tree by default).
+Writes ``cross_modal.json`` and ``cross_modal.md`` to ``--out`` (outside the tree by default)
+after every reported run, so a run cut short keeps what it measured. ``--cm-gp`` picks the loop's
+CM-GP; ``--cache DIR`` lets runs of several models share the prepared scenes
+(``benchmarks/run_gpu.sh cross`` runs the density average and the default on the same scenes).
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from vtcm_jax import cmgp
 from vtcm_jax import filter as F
 from vtcm_jax.loop import surprise as S
 from vtcm_jax.pipelines import demo as X
@@ -63,10 +67,11 @@ def prepared(set_name, seed, cache_dir):
     return prep
 
 
-def run_one(prep, seed, *, form, alpha, calibrated=True, learn_mean=False,
-            options=F.FilterOptions(), baselines=None, contact_gain=None):
-    """All arms on one prepared scene; returns a flat dict of figures. ``contact_gain`` (if
-    given) replaces the filter's push-model gain (the literal settings use 0)."""
+def run_one(prep, seed, *, form, alpha, cm_gp="calibrated", options=F.FilterOptions(),
+            baselines=None, contact_gain=None):
+    """All arms on one prepared scene; returns a flat dict of figures. ``cm_gp`` names the
+    loop's CM-GP (``cmgp.MODELS``); ``contact_gain`` (if given) replaces the filter's
+    push-model gain (the literal settings use 0)."""
     data, dt = prep.data, prep.dt
     if contact_gain is not None:
         push = data.model.push
@@ -82,8 +87,7 @@ def run_one(prep, seed, *, form, alpha, calibrated=True, learn_mean=False,
         baselines = (np.asarray(flat.means[:, :, 3]), np.asarray(cset.means[:, :, 3]))
     cap = max(8, 1 << int(np.ceil(np.log2(n))))
     hist, _, _ = X.run_loop(data, jnp.arange(n), k_filter, params, alpha=alpha, options=options,
-                            capacity=cap, form=form, calibrated=calibrated,
-                            learn_mean=learn_mean)
+                            capacity=cap, form=form, **cmgp.MODELS[cm_gp])
     order = np.asarray(hist.order)
     arms = {"cm": np.asarray(hist.mass_mean), "flat": baselines[0][order],
             "set": baselines[1][order]}
@@ -146,11 +150,17 @@ def main(argv=None) -> int:
                     help="every arm with the paper's literal settings (pipelines.study.LITERAL: "
                          "joint weights, plain 1/C draws, Liu-West h^2 V, contact_gain 0, the "
                          "printed surprise at --alpha, default the library's)")
-    ap.add_argument("--cm-gp", default="calibrated", choices=("calibrated", "learned-mean"),
+    ap.add_argument("--cm-gp", default="calibrated",
+                    choices=("calibrated", "learned-mean", "density"),
                     help="the loop's CM-GP model (vtcm demo --cm-gp)")
+    ap.add_argument("--cache", default=None,
+                    help="folder of the prepared scenes (default --out): runs of other models "
+                         "on the same scenes share it")
     args = ap.parse_args(argv)
     os.makedirs(args.out, exist_ok=True)
-    gp_kw = dict(learn_mean=args.cm_gp == "learned-mean")
+    cache = args.cache or args.out
+    os.makedirs(cache, exist_ok=True)
+    gp_kw = dict(cm_gp=args.cm_gp)
     from vtcm_jax.cli import avoid_cpu_wedge
     from vtcm_jax.util import compile_cache
 
@@ -168,7 +178,7 @@ def main(argv=None) -> int:
         rows = {}
         for set_name in sets:
             for seed in sweep_seeds:
-                prep = prepared(set_name, seed, args.out)
+                prep = prepared(set_name, seed, cache)
                 base = None
                 for f, alphas in GRID.items():
                     for a in alphas:
@@ -197,7 +207,7 @@ def main(argv=None) -> int:
     res = {}
     for set_name in sets:
         for seed in seeds:
-            prep = prepared(set_name, seed, args.out)
+            prep = prepared(set_name, seed, cache)
             r, _ = run_one(prep, seed, form=form, alpha=alpha, **lit, **gp_kw)
             r["seed"] = seed
             res.setdefault(set_name, []).append(r)
@@ -205,19 +215,27 @@ def main(argv=None) -> int:
                   f"{r['flat']['mse_early']:.4g}, GP@15 {r['gp_mse_surprise']:.4g}/"
                   f"{r['gp_mse_all']:.4g}, z2 {r['gp_calibration_z2']:.2f}", file=sys.stderr,
                   flush=True)
+            md = write(args, doc, res, form, alpha, t0)  # after every run: a cut run keeps it
+    print(md)
+    return 0
+
+
+def write(args, doc, res, form, alpha, t0) -> str:
+    """Write cross_modal.json and .md (atomically) with the runs so far; returns the table."""
     doc["results"] = res
     doc["seconds"] = time.time() - t0
     md = (f"Cross-modal figures{', literal settings' if args.literal else ''}, CM-GP "
           f"{args.cm_gp}, surprise "
           f"{form} alpha {alpha:g}; {doc['machine']}, jax "
-          f"{doc['jax']}, {doc['date']}, {doc['seconds']:.0f} s (scene preparation cached).\n\n"
+          f"{doc['jax']}, {doc['date']}, {doc['seconds']:.0f} s (with the preparation of "
+          "scenes not in the cache).\n\n"
           + table(res) + "\n")
-    with open(os.path.join(args.out, "cross_modal.json"), "w") as f:
-        json.dump(doc, f, indent=1)
-    with open(os.path.join(args.out, "cross_modal.md"), "w") as f:
-        f.write(md)
-    print(md)
-    return 0
+    for name, text in (("cross_modal.json", json.dumps(doc, indent=1)), ("cross_modal.md", md)):
+        tmp = os.path.join(args.out, name + ".tmp")
+        with open(tmp, "w") as f:
+            f.write(text)
+        os.replace(tmp, os.path.join(args.out, name))
+    return md
 
 
 if __name__ == "__main__":

@@ -8,6 +8,9 @@
 #   bash benchmarks/run_gpu.sh 1        # part 1 (re-estimation, CLI, EMS, roofline)
 #   bash benchmarks/run_gpu.sh 2        # part 2 (MJX robot pushes with images)
 #   bash benchmarks/run_gpu.sh 3        # part 3 (free-pusher pushes with images, filter, sweep, UKF)
+#   bash benchmarks/run_gpu.sh cross    # cross_modal.py, CM-GP density and calibrated on the same
+#                                       # scenes, household then paper30, seeds 0-4 (CM_MODELS,
+#                                       # CM_SETS, CM_SEEDS, CM_CACHE); results/cross_modal_<model>_<set>-gpu.json
 #   bash benchmarks/run_gpu.sh quick    # tiny sizes (a smoke test of this script, e.g. on a CPU);
 #                                       # results to $BENCH_RESULTS (default /tmp/vtcm-bench-quick)
 # PYTHON selects the interpreter (default: python). Part 2's robot step reads ROBOT_SIZES
@@ -68,6 +71,21 @@ if [ "$MODE" = quick ]; then
   step 60 ukf bench_ukf.py --sizes 1,2 --steps 5 --ref-steps 1 --repeats 1
   step 120 sim bench_sim.py --quick --repeats 1
   step 240 sim_robot bench_sim.py --robot --quick --repeats 1 --cpu-ref 2
+elif [ "$MODE" = cross ]; then
+  # each set's scenes are prepared once (the first model) and cached for the second; what
+  # comes back (at most 8 files): the JSONs (tables: cross_modal.py's table()) and one log
+  BACK=${OUT:-}
+  OUT=
+  for set in ${CM_SETS:-household paper30}; do
+    for model in ${CM_MODELS:-density calibrated}; do
+      step 480 "cross_${model}_${set}" cross_modal.py --cm-gp "$model" --sets "$set" \
+        --seeds "${CM_SEEDS:-0,1,2,3,4}" --cache "${CM_CACHE:-$RES/cross_cache}" --out "$RES/cross_tmp"
+      f="$RES/cross_modal_${model}_${set}-gpu.json"
+      [ -f "$RES/cross_tmp/cross_modal.json" ] && mv -f "$RES/cross_tmp/cross_modal.json" "$f"
+      [ -n "$BACK" ] && [ -f "$f" ] && cp -f "$f" "$BACK/"
+      [ -n "$BACK" ] && cat "$LOGS"/*.txt > "$BACK/cross_logs.txt"
+    done
+  done
 else
   # part 1 (or full): the end-to-end re-estimation figures first
   if [ "$MODE" = full ] || [ "$MODE" = 1 ]; then

@@ -337,3 +337,77 @@ def test_constant_mean_prior_matches_the_explicit_basis_function_form():
 def test_plain_gp_is_overconfident_at_one_object():
     """Negative control: the plain A8 model, fitted on one object, is far too confident."""
     assert _z2(1, calibrated=False, set_name="paper30") > 4.0
+
+
+def _sq_volume(X):
+    """Superquadric volume, closed form (Jaklic et al. 2000, eq. 2.60), SciPy's beta function."""
+    from scipy.special import beta as B_
+
+    e1, e2, a1, a2, a3 = X.T
+    return 2 * a1 * a2 * a3 * e1 * e2 * B_(e1 / 2 + 1, e1) * B_(e2 / 2, e2 / 2)
+
+
+def _gp_np(Xtr, t, Xq, mean, c, noise, mean_var=0.0):
+    """NumPy float64 GP with a known mean (a constant mean of variance ``mean_var`` as a kernel
+    term) and the calibrated model's features: (log evidence, predictive mean, variance)."""
+    feat = lambda A: np.column_stack([A[:, :2], np.log(A[:, 2:])]) / cmgp.gp.FEATURE_SCALE
+    k = lambda A, B: mean_var + c * np.exp(
+        -0.5 * ((feat(A)[:, None] - feat(B)[None]) ** 2).sum(-1))
+    Ky = k(Xtr, Xtr) + noise * np.eye(len(t))
+    Ki = np.linalg.inv(Ky)
+    r = t - mean
+    lml = -0.5 * r @ Ki @ r - 0.5 * np.linalg.slogdet(Ky)[1] - 0.5 * len(t) * np.log(2 * np.pi)
+    Ks = k(Xtr, Xq)
+    mu = mean + Ks.T @ Ki @ r
+    var = mean_var + c - np.einsum("ij,ik,kj->j", Ks, Ki, Ks) + noise
+    return lml, mu, var
+
+
+def test_density_average_matches_numpy_bayesian_model_average():
+    """``density=True`` on 3 objects (hyper-parameters at their modes, n < MIN_FIT): the
+    evidence weight and the mixture's moments equal a NumPy float64 reference built from the
+    closed-form volume: the calibrated GP in kg and the GP of ln(m / V) with mean prior
+    N(ln 500, 1) and LOG_HYPERPRIOR's modes, log-normal moments, even prior odds."""
+    rng = np.random.default_rng(2)
+    X = np.column_stack([rng.uniform(0.3, 1.5, (5, 2)), rng.uniform(0.03, 0.08, (5, 3))])
+    y = 700.0 * _sq_volume(X) * np.exp(0.1 * rng.standard_normal(5))
+    m = cmgp.fit(X[:3], y[:3], density=True, capacity=8)
+    mu, var = cmgp.predict(m, X[3:])
+    w = float(cmgp.density_weight(m))
+
+    v = cmgp.PRIOR_VAR / 2
+    la, ma, va = _gp_np(X[:3], y[:3], X[3:], 0.5, v, v)
+    m0, s0 = cmgp.DENSITY_PRIOR
+    t = np.log(y[:3]) - np.log(_sq_volume(X[:3]))
+    ld, md, vd = _gp_np(X[:3], t, X[3:], m0, 0.5, 0.1, mean_var=s0**2)
+    md = md + np.log(_sq_volume(X[3:]))
+    ld -= np.sum(np.log(y[:3]))  # the density of ln m -> of m
+    mean_d, var_d = np.exp(md + vd / 2), np.expm1(vd) * np.exp(2 * md + vd)
+    want_w = 1 / (1 + np.exp(la - ld))
+    want_mu = (1 - want_w) * ma + want_w * mean_d
+    want_var = (1 - want_w) * va + want_w * var_d + want_w * (1 - want_w) * (ma - mean_d) ** 2
+    np.testing.assert_allclose(w, want_w, rtol=2e-3, atol=1e-4)
+    np.testing.assert_allclose(mu, want_mu, rtol=2e-3)
+    np.testing.assert_allclose(var, want_var, rtol=5e-3)
+    # before any object both GPs give A9's flat prior, so the average does too
+    np.testing.assert_allclose(cmgp.predict(cmgp.empty(8, density=True), X[0]),
+                               [0.5, 0.0625], rtol=1e-6)
+    with pytest.raises(ValueError, match="density"):
+        cmgp.gp.empty(8, density=True, learn_mean=True)
+
+
+def test_density_average_learns_a_material_from_a_few_objects():
+    """Objects of one material (700 kg/m^3, 5 % scatter; the prior's median is 500): after 8
+    objects the evidence favours the density GP, its predictions of 16 new shapes are off by
+    at most twice the scatter (RMS in ln), and its MSE is under a tenth of the shape-only
+    GP's."""
+    rng = np.random.default_rng(4)
+    X = np.column_stack([rng.uniform(0.3, 1.7, (24, 2)), rng.uniform(0.02, 0.09, (24, 3))])
+    y = 700.0 * _sq_volume(X) * np.exp(0.05 * rng.standard_normal(24))
+    dens = cmgp.fit(X[:8], y[:8], density=True, capacity=16)
+    shape = cmgp.fit(X[:8], y[:8], capacity=16)
+    mu_d, _ = cmgp.predict(dens, X[8:])
+    mu_s, _ = cmgp.predict(shape, X[8:])
+    assert float(cmgp.density_weight(dens)) > 0.9
+    assert np.sqrt(np.mean(np.log(np.asarray(mu_d) / y[8:]) ** 2)) < 2 * 0.05
+    assert np.mean((mu_d - y[8:]) ** 2) < 0.1 * np.mean((mu_s - y[8:]) ** 2)

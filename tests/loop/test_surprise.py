@@ -40,6 +40,8 @@ def test_threshold_and_first_object():
     at = np.asarray(surprise.should_add(np.array([0.99 * a, a]), np.array([5, 5])))
     assert at.tolist() == [False, True]
     assert float(surprise.data_fraction(np.zeros(0, bool))) == 0.0
+    warm = np.asarray(surprise.should_add(np.zeros(3), np.array([0, 3, 4]), warmup=4))
+    assert warm.tolist() == [True, True, False]
     with pytest.raises(InputError, match="form"):
         surprise.surprise(0.1, 0.2, 0.3, form="kl")
 
@@ -74,3 +76,30 @@ def test_bayesian_surprise_is_the_kl_divergence_numerically():
     assert float(surprise.surprise(0.5, 0.5, 0.0625, form="bayesian", var_h=0.0004)) > 1.0
     with pytest.raises(InputError, match="var_h"):
         surprise.surprise(0.5, 0.5, 0.0625, form="bayesian")
+
+
+def test_density_loop_adds_its_first_min_fit_objects_then_by_surprise():
+    """The lifelong loop's learn step with the density-averaged CM-GP: its first MIN_FIT (4)
+    objects join the surprise GP even when unsurprising (the filter returns the prior mean),
+    after which an unsurprising object does not; the calibrated GP adds only its first."""
+    import jax
+    import jax.numpy as jnp
+
+    from vtcm_jax.loop import lifelong
+
+    learn = jax.jit(lifelong.learn, static_argnames=("config",))
+    predict = jax.jit(cmgp.gp.predict)
+
+    rng = np.random.default_rng(3)
+    betas = jnp.asarray(np.column_stack([rng.uniform(0.4, 1.4, (6, 2)),
+                                         rng.uniform(0.03, 0.07, (6, 3))]), jnp.float32)
+    gt = jnp.full(6, 0.3)
+    for density, want in ((True, [True] * 4 + [False] * 2), (False, [True] + [False] * 5)):
+        cfg = lifelong.LoopConfig(capacity=8, gp_steps=5, density=density)
+        state, added = lifelong.init_state(cfg), []
+        for i in range(6):
+            mean0, var0 = predict(state.gp_surprise, betas[i])
+            state, row = learn(state, betas, i, mean0, var0, mean0, 1e-4, gt, 0.5, config=cfg)
+            added.append(bool(row["added"]))
+        assert added == want, (density, added)
+        assert int(state.gp_all.n) == 6 and int(state.gp_surprise.n) == sum(want)

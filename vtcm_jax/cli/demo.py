@@ -95,7 +95,9 @@ def register(subparsers) -> None:
                    choices=tuple(cmgp.MODELS),
                    help="CM-GP model: calibrated (mass in kg, the flat prior as the GP's prior, "
                         "hyperpriors; default), learned-mean (the same, also learning the "
-                        "set's mean mass) or plain (the A8 model)")
+                        "set's mean mass), density (the calibrated GP averaged with a GP of "
+                        "ln density, kg/m^3, by their evidence: for sets where mass follows "
+                        "volume) or plain (the A8 model)")
     p.add_argument("--mass-update", default="conjugate", choices=("conjugate", "liu-west"),
                    help="filter mass update: conjugate (Rao-Blackwellised, default) or liu-west")
     p.add_argument(

@@ -75,6 +75,9 @@ def register(subparsers) -> None:
                    help="the paper's literal settings (vtcm_jax.pipelines.study.LITERAL): joint "
                         "vision + touch weights, plain 1/C draws, contact_gain 0, the printed "
                         "surprise")
+    p.add_argument("--cm-gp", default="calibrated", choices=("calibrated", "learned-mean",
+                                                             "density"),
+                   help="the loop's CM-GP model, as vtcm demo --cm-gp (default calibrated)")
     p.add_argument("--seed", type=int, default=0, help="seed (integer >= 0, default 0)")
     p.set_defaults(func=run)
 
@@ -114,7 +117,8 @@ def run(args) -> int:
         kw["form"] = args.surprise or kw.get("form")
         doc = study.run_study(predictability=pred, force_noise=noise, seeds=args.seeds,
                               orders=args.orders, n_objects=args.objects, steps=args.steps,
-                              seed=args.seed, alpha=args.alpha, progress=step, **kw)
+                              seed=args.seed, alpha=args.alpha, cm_gp=args.cm_gp,
+                              progress=step, **kw)
     doc["wall_s"] = time.time() - t0  # on this machine, compile included
     os.makedirs(args.out, exist_ok=True)
     write_json_atomic(os.path.join(args.out, "study.json"), doc)

@@ -25,6 +25,7 @@ from vtcm_jax.cmgp.api import refit as refit
 from vtcm_jax.cmgp.gp import CAPACITY as CAPACITY
 from vtcm_jax.cmgp.gp import DEFAULT_BOUNDS as DEFAULT_BOUNDS
 from vtcm_jax.cmgp.gp import DEFAULT_HYPERPRIOR as DEFAULT_HYPERPRIOR
+from vtcm_jax.cmgp.gp import DENSITY_PRIOR as DENSITY_PRIOR
 from vtcm_jax.cmgp.gp import FEATURE_SCALE as FEATURE_SCALE
 from vtcm_jax.cmgp.gp import GRAD_TOL as GRAD_TOL
 from vtcm_jax.cmgp.gp import LEARN_MEAN_HYPERPRIOR as LEARN_MEAN_HYPERPRIOR
@@ -43,5 +44,6 @@ from vtcm_jax.cmgp.gp import Bounds as Bounds
 from vtcm_jax.cmgp.gp import D as D
 from vtcm_jax.cmgp.gp import HyperPrior as HyperPrior
 from vtcm_jax.cmgp.gp import Model as Model
+from vtcm_jax.cmgp.gp import density_weight as density_weight
 from vtcm_jax.cmgp.gp import empty as empty
 from vtcm_jax.cmgp.gp import with_params as with_params

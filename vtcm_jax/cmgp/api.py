@@ -31,9 +31,10 @@ _predict = jax.jit(gp.predict, static_argnames=("include_noise",))
 _lml = jax.jit(gp.log_marginal_likelihood, static_argnames=("natural",))
 
 # the named CM-GP models of the CLI (`vtcm demo --cm-gp`, cmgp.json's "model") -> fit options
-MODELS = {"calibrated": {"calibrated": True, "learn_mean": False},
-          "learned-mean": {"calibrated": True, "learn_mean": True},
-          "plain": {"calibrated": False, "learn_mean": False}}
+MODELS = {"calibrated": {"calibrated": True, "learn_mean": False, "density": False},
+          "learned-mean": {"calibrated": True, "learn_mean": True, "density": False},
+          "density": {"calibrated": True, "learn_mean": False, "density": True},
+          "plain": {"calibrated": False, "learn_mean": False, "density": False}}
 
 
 MASS_RANGE = (0.001, 100.0)
@@ -96,11 +97,11 @@ def refit(model: Model, *, key=None, bounds: Bounds = DEFAULT_BOUNDS, n_steps: i
 def fit(X, y, *, key=None, capacity: int = CAPACITY, calibrated: bool = True,
         additive: bool = False, log_mass: bool = False, shared_length: bool = False,
         bounds: Bounds = DEFAULT_BOUNDS, hyperprior: HyperPrior | None = None,
-        learn_mean: bool = False, n_steps: int = 30) -> Model:
+        learn_mean: bool = False, density: bool = False, n_steps: int = 30) -> Model:
     """Fit a CM-GP to shapes ``X [n, 5]`` and masses ``y [n]`` (kg); ``n <= capacity``.
 
     Deterministic without ``key`` (restart grid); ``key`` adds random restarts. See
-    :mod:`vtcm_jax.cmgp.gp` for the models (A8, A9, ``learn_mean``). Raises
+    :mod:`vtcm_jax.cmgp.gp` for the models (A8, A9, ``learn_mean``, ``density``). Raises
     :class:`InputError` on bad input.
     """
     X = check_shapes(as_finite_array(X, "X", shape=(None, D)), "X")
@@ -108,14 +109,17 @@ def fit(X, y, *, key=None, capacity: int = CAPACITY, calibrated: bool = True,
     if X.shape[0] > capacity:
         raise InputError(f"X: {X.shape[0]} rows exceed the capacity {capacity}")
     m = gp.empty(capacity, calibrated=calibrated, additive=additive, log_mass=log_mass,
-                 hyperprior=hyperprior, learn_mean=learn_mean)
+                 hyperprior=hyperprior, learn_mean=learn_mean, density=density)
     n = X.shape[0]
     Xp = np.zeros((capacity, D))
     Xp[:n] = X
     yp = np.zeros((capacity,))
     yp[:n] = y
-    m = m._replace(X=jnp.asarray(Xp, m.X.dtype), y=jnp.asarray(yp, m.y.dtype),
-                   mask=jnp.asarray(np.arange(capacity) < n))
+    data = dict(X=jnp.asarray(Xp, m.X.dtype), y=jnp.asarray(yp, m.y.dtype),
+                mask=jnp.asarray(np.arange(capacity) < n))
+    m = m._replace(**data)
+    if density:
+        m = m._replace(density=m.density._replace(**data))
     return refit(m, key=key, bounds=bounds, n_steps=n_steps, shared_length=shared_length)
 
 

@@ -63,6 +63,21 @@ the default is a hierarchical model whose prior, before any data, *is* the flat 
   ``sigma_n^2`` at random, and the GP turns overconfident (mean z^2 of a held-out object of
   paper30 up to 2.5 at n = 2-3, against 1.3-1.5 with the modes; ``tests/cmgp``).
 
+**Density average** (option ``density=True``, ``vtcm demo --cm-gp density``). Mass is density
+times volume; where one material dominates a set, the volume says most of the mass, and a GP
+over shape alone needs many objects to learn that. This model averages the calibrated GP with a
+second one over the same data: a GP of ln(m / V(beta)) (the superquadric's volume; the
+``volume_mean`` target) with :data:`LOG_HYPERPRIOR` and a constant mean of prior
+:data:`DENSITY_PRIOR`. Their weights are their posterior probabilities from the evidence of the
+masses seen (:func:`density_weight`; Bayesian model averaging, Rasmussen & Williams 2006,
+Sec. 5.2, at fitted hyper-parameters), and the prediction is the mixture's mean and variance.
+With no data both give A9. In the lifelong loop its first :data:`MIN_FIT` objects always join
+the surprise GP (:mod:`vtcm_jax.loop.lifelong`). Where mass follows volume it pays: in
+``vtcm study`` at a density spread of 0 the CM arm's early mass MSE is 0.26-0.45x the flat
+prior's, against 0.53-0.66x with the default. Not the default, because on the built-in sets,
+where volume says little, it costs: 0.83x against 0.77x (household) and 1.30x against 1.05x
+(paper30) on 2 seeds (benchmarks/README.md).
+
 The log-mass variant (``log_mass=True``) has a constant mean estimated by generalised least
 squares with a vague prior, its uncertainty added to the predictive variance (Rasmussen &
 Williams 2006, Sec. 2.7, eq. 2.42), and ln-unit hyperpriors (:data:`LOG_HYPERPRIOR`: ``c``
@@ -130,6 +145,11 @@ DEFAULT_HYPERPRIOR = HyperPrior()  # the calibrated model in kg
 LEARN_MEAN_HYPERPRIOR = HyperPrior((float(np.log(LEARN_MEAN_SPLIT[1])), 0.5), (0.0, 1.0),
                                    (float(np.log(LEARN_MEAN_SPLIT[2])), 1.5))
 LOG_HYPERPRIOR = HyperPrior((float(np.log(0.5)), 0.5), (0.0, 1.0), (float(np.log(0.1)), 1.5))
+# density=True: the prior of the density GP's constant mean, ln(kg/m^3) (median, std): the
+# effective densities of pushable household objects, empty cartons (~50-250 kg/m^3) through
+# wood (350-900), plastics and filled containers (900-1400) to glass (2500) and steel shells
+# (sim/household.py's classes and sources), lie within 2 std of 500 kg/m^3 (68-3700)
+DENSITY_PRIOR = (float(np.log(500.0)), 1.0)
 
 
 class Model(NamedTuple):
@@ -154,6 +174,7 @@ class Model(NamedTuple):
     mean_prior: jax.Array  # [2] (mean, variance) of the constant mean, raw target units:
     #                        finite variance (0: known) = a constant kernel term of that
     #                        variance around that mean; inf = vague GLS (eq. 2.42)
+    density: Model | None = None  # the density GP averaged with this one (``density=True``)
 
     @property
     def n(self) -> jax.Array:
@@ -167,7 +188,8 @@ def _float():
 
 def empty(capacity: int = CAPACITY, *, calibrated: bool = True, additive: bool = False,
           log_mass: bool = False, volume_mean: bool = False,
-          hyperprior: HyperPrior | None = None, learn_mean: bool = False) -> Model:
+          hyperprior: HyperPrior | None = None, learn_mean: bool = False,
+          density: bool = False) -> Model:
     """An empty model of fixed ``capacity``; predicts the flat prior N(0.5, 0.25^2) (A9).
 
     ``calibrated`` (default) selects the calibrated model of the module docstring (mass in kg,
@@ -175,12 +197,16 @@ def empty(capacity: int = CAPACITY, *, calibrated: bool = True, additive: bool =
     model. ``log_mass`` models log mass instead (calibrated: with :data:`LOG_HYPERPRIOR` and a
     vague GLS mean), ``volume_mean`` the log apparent density ``log(y / V(beta))``.
     ``hyperprior`` (calibrated only) defaults to the one of the target. ``learn_mean``
-    (calibrated, mass target): the set's mean mass is learned (module docstring).
+    (calibrated, mass target): the set's mean mass is learned (module docstring). ``density``
+    (calibrated, mass target): the model is averaged with a GP of log density, weighted by
+    their evidence (:func:`density_weight`; module docstring).
     """
     f = _float()
     log_target = log_mass or volume_mean
     if learn_mean and (log_target or not calibrated):
         raise ValueError("learn_mean needs the calibrated model of mass")
+    if density and (log_target or not calibrated or learn_mean):
+        raise ValueError("density needs the calibrated model of mass (without learn_mean)")
     if hyperprior is None:
         hyperprior = (LOG_HYPERPRIOR if log_target else
                       LEARN_MEAN_HYPERPRIOR if learn_mean else DEFAULT_HYPERPRIOR)
@@ -202,7 +228,16 @@ def empty(capacity: int = CAPACITY, *, calibrated: bool = True, additive: bool =
         additive=jnp.asarray(additive), log_mass=jnp.asarray(log_mass),
         log_density=jnp.asarray(volume_mean), natural=jnp.asarray(calibrated),
         gls_mean=jnp.asarray(calibrated), hyper=jnp.asarray(hyper, f),
-        mean_prior=jnp.asarray(mean_prior, f))
+        mean_prior=jnp.asarray(mean_prior, f),
+        density=_density_gp(capacity) if density else None)
+
+
+def _density_gp(capacity: int) -> Model:
+    """The density GP of ``density=True``: ln(mass / V(beta)) with :data:`LOG_HYPERPRIOR` and a
+    constant mean of prior :data:`DENSITY_PRIOR` (a constant kernel term)."""
+    m = empty(capacity, volume_mean=True)
+    mu, sd = DENSITY_PRIOR
+    return m._replace(mean_prior=jnp.asarray([mu, sd**2], m.X.dtype))
 
 
 def add(model: Model, x, y) -> Model:
@@ -211,6 +246,8 @@ def add(model: Model, x, y) -> Model:
     A full buffer is left unchanged (inside jit nothing can raise; the validated entry point
     :func:`vtcm_jax.cmgp.add` raises instead). Call :func:`refit` afterwards.
     """
+    if model.density is not None:
+        return add(model._replace(density=None), x, y)._replace(density=add(model.density, x, y))
     x = jnp.asarray(x, model.X.dtype)
     y = jnp.asarray(y, model.y.dtype)
     idx = jnp.argmin(model.mask)  # first False
@@ -334,6 +371,11 @@ def refit(model: Model, *, key=None, bounds: Bounds = DEFAULT_BOUNDS, n_steps: i
     grid) plus 4 random ones when ``key`` is given; keeps the best.
     ``shared_length=True`` ties the five length scales (A8 option).
     """
+    if model.density is not None:  # each GP of the average keeps its own hyper-parameters
+        k1, k2 = (None, None) if key is None else jax.random.split(key)
+        kw = dict(bounds=bounds, n_steps=n_steps, shared_length=shared_length)
+        return refit(model._replace(density=None), key=k1, **kw)._replace(
+            density=refit(model.density, key=k2, **kw))
     f = model.X.dtype
     maskf = model.mask.astype(f)
     n = jnp.sum(maskf)
@@ -441,6 +483,12 @@ def predict(model: Model, Xq, *, include_noise: bool = True, sigma_min: float = 
         mu, var = predict(model, Xq[None], include_noise=include_noise, sigma_min=sigma_min,
                           m_min=m_min)
         return mu[0], var[0]
+    if model.density is not None:  # the evidence-weighted mixture, moment-matched
+        kw = dict(include_noise=include_noise, sigma_min=sigma_min, m_min=m_min)
+        ms, vs = predict(model._replace(density=None), Xq, **kw)
+        md, vd = predict(model.density, Xq, **kw)
+        w = density_weight(model)
+        return (1 - w) * ms + w * md, (1 - w) * vs + w * vd + w * (1 - w) * (ms - md) ** 2
     Xs, maskf, t = _standardised(model)
     gp = _gp(model, model.log_amp, model.log_length, model.log_noise, Xs, maskf)
     Xqs = (_features(model, Xq) - model.x_mean) / model.x_std
@@ -479,3 +527,17 @@ def predict(model: Model, Xq, *, include_noise: bool = True, sigma_min: float = 
     var = jnp.maximum(var, jnp.asarray(sigma_min, var.dtype) ** 2)
     have = model.n > 0
     return jnp.where(have, mu, PRIOR_MEAN), jnp.where(have, var, PRIOR_VAR)
+
+
+def density_weight(model: Model) -> jax.Array:
+    """Posterior probability ``[]`` of the density GP in a ``density=True`` model: the two GPs'
+    evidence for the masses seen, in kg (the density GP's, of ln(m / V), less ``sum ln m``, the
+    change of variables), at their fitted hyper-parameters (type-II, Rasmussen & Williams 2006,
+    Sec. 5.2), with even prior odds. 1/2 with no data (both GPs then predict A9)."""
+    if model.density is None:
+        return jnp.zeros((), model.X.dtype)
+    shape_gp, dens = model._replace(density=None), model.density
+    jac = jnp.sum(jnp.where(dens.mask, jnp.log(jnp.where(dens.mask, dens.y, 1.0)), 0.0))
+    gap = (log_marginal_likelihood(dens, natural=True) - jac
+           - log_marginal_likelihood(shape_gp, natural=True))
+    return jax.nn.sigmoid(gap)

@@ -47,6 +47,7 @@ class LoopConfig(NamedTuple):
     form: str = FORM
     calibrated: bool = True
     learn_mean: bool = False  # the CM-GP learns the set's mean mass (cmgp.empty option)
+    density: bool = False  # the CM-GP is averaged with a density GP (cmgp.empty option)
 
 
 class LoopState(NamedTuple):
@@ -75,7 +76,7 @@ class LoopHistory(NamedTuple):
 def init_state(config: LoopConfig = LoopConfig()) -> LoopState:
     """The carry before the first object: two empty CM-GPs (the flat prior, A9)."""
     gp0 = cmgp.empty(config.capacity, calibrated=config.calibrated,
-                     learn_mean=config.learn_mean)
+                     learn_mean=config.learn_mean, density=config.density)
     return LoopState(gp0, gp0, jnp.int32(0))
 
 
@@ -112,7 +113,11 @@ def learn(state: LoopState, gp_beta, i, mean0, var0, mu_h, var_h, gt_mass, alpha
     refit = lambda g, b, m: cmgp.refit(cmgp.add(g, b, m), n_steps=config.gp_steps)
     beta = gp_beta[i]
     s = surprise_mod.surprise(mu_h, mean0, var0, form=config.form, var_h=var_h)
-    added = surprise_mod.should_add(s, state.seen, alpha=alpha)  # the first is always added (A9)
+    # the first object is always added (A9); with the density average, the first MIN_FIT: its
+    # density GP's width before then is its hyperprior's, wide enough (about a factor 2 in
+    # mass) that nothing is surprising, and without data it would never be fitted
+    added = surprise_mod.should_add(s, state.gp_surprise.n, alpha=alpha,
+                                    warmup=cmgp.MIN_FIT if config.density else 1)
     # only a changed dataset needs a refit (a real branch unless vmapped over orders)
     gp_s = jax.lax.cond(added, lambda g: refit(g, beta, mu_h), lambda g: g, state.gp_surprise)
     gp_all = refit(state.gp_all, beta, mu_h)
@@ -125,15 +130,15 @@ def learn(state: LoopState, gp_beta, i, mean0, var0, mu_h, var_h, gt_mass, alpha
 def lifelong(data: LoopData, order, key, params: F.FilterParams, *, alpha=ALPHA,
              options: F.FilterOptions = F.FilterOptions(), capacity: int = cmgp.CAPACITY,
              gp_steps: int = 30, form: str = FORM, calibrated: bool = True,
-             learn_mean: bool = False):
+             learn_mean: bool = False, density: bool = False):
     """Run the loop over ``order [n]`` (object indices) as one ``lax.scan`` of :func:`loop_step`.
 
     Pure (jit it, or use :func:`vtcm_jax.pipelines.demo.run_loop`) and vmappable.
-    ``calibrated`` and ``learn_mean`` pick the CM-GP model (:func:`vtcm_jax.cmgp.empty`);
-    ``form`` and ``alpha`` the surprise rule. Returns ``(LoopHistory, final surprise GP, final
-    all-points GP)``.
+    ``calibrated``, ``learn_mean`` and ``density`` pick the CM-GP model
+    (:func:`vtcm_jax.cmgp.empty`); ``form`` and ``alpha`` the surprise rule. Returns
+    ``(LoopHistory, final surprise GP, final all-points GP)``.
     """
-    config = LoopConfig(options, capacity, gp_steps, form, calibrated, learn_mean)
+    config = LoopConfig(options, capacity, gp_steps, form, calibrated, learn_mean, density)
     n = order.shape[0]
     # one filter key per object, not per step: with the key of the constant-prior baselines
     # every arm filters each object with the same Monte-Carlo draws, so their difference is

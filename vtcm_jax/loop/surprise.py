@@ -56,9 +56,10 @@ def surprise(mu_h, mu_0, var_0, *, form: str = "mahalanobis", var_h=None):
     return maha
 
 
-def should_add(score, n_data, *, alpha: float = ALPHA):
-    """Add the object if ``score >= alpha`` or the dataset holds ``n_data == 0`` objects (A9)."""
-    return (score >= alpha) | (jnp.asarray(n_data) == 0)
+def should_add(score, n_data, *, alpha: float = ALPHA, warmup: int = 1):
+    """Add the object if ``score >= alpha`` or the dataset holds fewer than ``warmup`` objects
+    (``n_data``; A9: the first is always added)."""
+    return (score >= alpha) | (jnp.asarray(n_data) < warmup)
 
 
 def data_fraction(added) -> jax.Array:

@@ -63,14 +63,15 @@ class CellRuns(NamedTuple):
 
 
 @compile_cache.jit(static_argnames=("n_objects", "n_orders", "steps", "options", "form",
-                                    "capacity"))
+                                    "capacity", "cm_gp"))
 def run_cell(keys, s_ln_density, sigma_force, params: F.FilterParams, alpha, contact_gain=1.0,
              *, n_objects: int, n_orders: int, steps: int, options: F.FilterOptions, form: str,
-             capacity: int) -> CellRuns:
+             capacity: int, cm_gp: str = "calibrated") -> CellRuns:
     """One grid cell for the seeds' ``keys [S]``: one program, vmapped over seeds and orders;
     ``s_ln_density``, ``sigma_force`` (N), ``params``, ``alpha`` and the filter model's
     ``contact_gain`` (:func:`vtcm_jax.dynamics.push.make_params`; the truth always uses 1) are
-    values (one compiled program serves the whole grid)."""
+    values (one compiled program serves the whole grid). ``cm_gp``: the loop's CM-GP, a key of
+    :data:`vtcm_jax.cmgp.MODELS`."""
 
     def one_seed(key):
         k_set, k_ord, k_filter = jax.random.split(key, 3)
@@ -85,7 +86,7 @@ def run_cell(keys, s_ln_density, sigma_force, params: F.FilterParams, alpha, con
         # one filter key for every order and arm: common random numbers (loop.lifelong)
         hist, _, _ = jax.vmap(lambda o: lifelong(
             data, o, k_filter, params, alpha=alpha, options=options, capacity=capacity,
-            form=form))(orders)
+            form=form, **cmgp.MODELS[cm_gp]))(orders)
         flat = flat_baseline(data, k_filter, params, options=options)
         gt = truth.mass
         var = jnp.maximum(jnp.var(gt), 1e-6)
@@ -133,9 +134,9 @@ def run_study(*, predictability=PREDICTABILITY, force_noise=FORCE_NOISE, seeds: 
               orders: int = 3, n_objects: int = 15, steps: int = 50, seed: int = 0,
               options: F.FilterOptions = F.FilterOptions(), form: str | None = None,
               alpha: float | None = None, params: F.FilterParams | None = None,
-              contact_gain: float = 1.0, progress=None) -> dict:
+              contact_gain: float = 1.0, cm_gp: str = "calibrated", progress=None) -> dict:
     """The whole grid; returns the study document (settings, one record per cell). ``**LITERAL``
-    gives the paper's literal settings."""
+    gives the paper's literal settings; ``cm_gp`` names the CM-GP (:data:`cmgp.MODELS`)."""
     form = surprise.FORM if form is None else form
     alpha = surprise.ALPHA if alpha is None else alpha
     base = F.default_params() if params is None else params
@@ -148,7 +149,8 @@ def run_study(*, predictability=PREDICTABILITY, force_noise=FORCE_NOISE, seeds: 
             runs = run_cell(keys, jnp.float32(s_ln), jnp.float32(sf),
                             base._replace(sigma_touch=jnp.float32(sf)), jnp.float32(alpha),
                             jnp.float32(contact_gain), n_objects=n_objects, n_orders=orders,
-                            steps=steps, options=options, form=form, capacity=cap)
+                            steps=steps, options=options, form=form, capacity=cap,
+                            cm_gp=cm_gp)
             cells.append({"s_ln_density": float(s_ln), "sigma_force": float(sf),
                           **cell_metrics(jax.block_until_ready(runs))})
             if progress:
@@ -157,6 +159,7 @@ def run_study(*, predictability=PREDICTABILITY, force_noise=FORCE_NOISE, seeds: 
                          "force_noise": [float(v) for v in force_noise], "seeds": seeds,
                          "orders": orders, "objects": n_objects, "steps": steps, "dt": DT,
                          "seed": seed, "rho": RHO, "form": form, "alpha": float(alpha),
+                         "cm_gp": cm_gp,
                          "filter_options": options._asdict(), "contact_gain": contact_gain,
                          "flat_prior": [cmgp.PRIOR_MEAN, float(np.sqrt(cmgp.PRIOR_VAR))]},
             "cells": cells}
