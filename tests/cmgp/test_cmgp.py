@@ -404,8 +404,8 @@ def test_density_average_learns_a_material_from_a_few_objects():
     rng = np.random.default_rng(4)
     X = np.column_stack([rng.uniform(0.3, 1.7, (24, 2)), rng.uniform(0.02, 0.09, (24, 3))])
     y = 700.0 * _sq_volume(X) * np.exp(0.05 * rng.standard_normal(24))
-    dens = cmgp.fit(X[:8], y[:8], density=True, capacity=16)
-    shape = cmgp.fit(X[:8], y[:8], capacity=16)
+    dens = cmgp.fit(X[:8], y[:8], density=True, capacity=8)  # shares the program above
+    shape = cmgp.fit(X[:8], y[:8], capacity=8)
     mu_d, _ = cmgp.predict(dens, X[8:])
     mu_s, _ = cmgp.predict(shape, X[8:])
     assert float(cmgp.density_weight(dens)) > 0.9

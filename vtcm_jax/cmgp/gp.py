@@ -540,4 +540,5 @@ def density_weight(model: Model) -> jax.Array:
     jac = jnp.sum(jnp.where(dens.mask, jnp.log(jnp.where(dens.mask, dens.y, 1.0)), 0.0))
     gap = (log_marginal_likelihood(dens, natural=True) - jac
            - log_marginal_likelihood(shape_gp, natural=True))
-    return jax.nn.sigmoid(gap)
+    # a non-finite evidence (a failed Cholesky) falls back to the shape GP, never a NaN prior
+    return jnp.where(jnp.isfinite(gap), jax.nn.sigmoid(gap), 0.0)
