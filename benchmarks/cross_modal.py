@@ -151,7 +151,7 @@ def main(argv=None) -> int:
                          "joint weights, plain 1/C draws, Liu-West h^2 V, contact_gain 0, the "
                          "printed surprise at --alpha, default the library's)")
     ap.add_argument("--cm-gp", default="calibrated",
-                    choices=("calibrated", "learned-mean", "density"),
+                    choices=cmgp.LOOP_MODELS,
                     help="the loop's CM-GP model (vtcm demo --cm-gp)")
     ap.add_argument("--cache", default=None,
                     help="folder of the prepared scenes (default --out): runs of other models "

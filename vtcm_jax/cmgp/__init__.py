@@ -13,6 +13,7 @@ To change the kernel, edit ``_kernel`` in :mod:`vtcm_jax.cmgp.gp` (one place).
 from vtcm_jax.cmgp import api as api
 from vtcm_jax.cmgp import gp as gp
 from vtcm_jax.cmgp.api import AXIS_MAX as AXIS_MAX
+from vtcm_jax.cmgp.api import LOOP_MODELS as LOOP_MODELS
 from vtcm_jax.cmgp.api import MASS_RANGE as MASS_RANGE
 from vtcm_jax.cmgp.api import MODELS as MODELS
 from vtcm_jax.cmgp.api import add as add
@@ -46,4 +47,6 @@ from vtcm_jax.cmgp.gp import HyperPrior as HyperPrior
 from vtcm_jax.cmgp.gp import Model as Model
 from vtcm_jax.cmgp.gp import density_weight as density_weight
 from vtcm_jax.cmgp.gp import empty as empty
+from vtcm_jax.cmgp.gp import warmup as warmup
+from vtcm_jax.cmgp.gp import with_data as with_data
 from vtcm_jax.cmgp.gp import with_params as with_params

@@ -35,6 +35,7 @@ MODELS = {"calibrated": {"calibrated": True, "learn_mean": False, "density": Fal
           "learned-mean": {"calibrated": True, "learn_mean": True, "density": False},
           "density": {"calibrated": True, "learn_mean": False, "density": True},
           "plain": {"calibrated": False, "learn_mean": False, "density": False}}
+LOOP_MODELS = tuple(m for m in MODELS if MODELS[m]["calibrated"])  # those a study compares
 
 
 MASS_RANGE = (0.001, 100.0)
@@ -115,11 +116,7 @@ def fit(X, y, *, key=None, capacity: int = CAPACITY, calibrated: bool = True,
     Xp[:n] = X
     yp = np.zeros((capacity,))
     yp[:n] = y
-    data = dict(X=jnp.asarray(Xp, m.X.dtype), y=jnp.asarray(yp, m.y.dtype),
-                mask=jnp.asarray(np.arange(capacity) < n))
-    m = m._replace(**data)
-    if density:
-        m = m._replace(density=m.density._replace(**data))
+    m = gp.with_data(m, Xp, yp, np.arange(capacity) < n)
     return refit(m, key=key, bounds=bounds, n_steps=n_steps, shared_length=shared_length)
 
 

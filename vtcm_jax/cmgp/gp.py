@@ -240,6 +240,23 @@ def _density_gp(capacity: int) -> Model:
     return m._replace(mean_prior=jnp.asarray([mu, sd**2], m.X.dtype))
 
 
+def with_data(model: Model, X, y, mask) -> Model:
+    """The model holding the buffers ``X [cap, 5]``, ``y [cap]`` (kg), ``mask [cap]`` (the
+    density GP of ``density=True`` too); no refit."""
+    data = dict(X=jnp.asarray(X, model.X.dtype), y=jnp.asarray(y, model.y.dtype),
+                mask=jnp.asarray(mask, bool))
+    dens = None if model.density is None else model.density._replace(**data)
+    return model._replace(**data, density=dens)
+
+
+def warmup(model: Model) -> int:
+    """How many objects the surprise rule always adds to this model (static): the first (A9),
+    or with ``density=True`` the first :data:`MIN_FIT`: the density GP's width before then is
+    its hyperprior's, wide enough (about a factor 2 in mass) that nothing is surprising, and
+    without data it would never be fitted."""
+    return 1 if model.density is None else MIN_FIT
+
+
 def add(model: Model, x, y) -> Model:
     """Insert ``(x [5], y [] kg)`` into the first free slot; no refit (pure, jittable).
 

@@ -113,11 +113,8 @@ def learn(state: LoopState, gp_beta, i, mean0, var0, mu_h, var_h, gt_mass, alpha
     refit = lambda g, b, m: cmgp.refit(cmgp.add(g, b, m), n_steps=config.gp_steps)
     beta = gp_beta[i]
     s = surprise_mod.surprise(mu_h, mean0, var0, form=config.form, var_h=var_h)
-    # the first object is always added (A9); with the density average, the first MIN_FIT: its
-    # density GP's width before then is its hyperprior's, wide enough (about a factor 2 in
-    # mass) that nothing is surprising, and without data it would never be fitted
     added = surprise_mod.should_add(s, state.gp_surprise.n, alpha=alpha,
-                                    warmup=cmgp.MIN_FIT if config.density else 1)
+                                    warmup=cmgp.warmup(state.gp_surprise))
     # only a changed dataset needs a refit (a real branch unless vmapped over orders)
     gp_s = jax.lax.cond(added, lambda g: refit(g, beta, mu_h), lambda g: g, state.gp_surprise)
     gp_all = refit(state.gp_all, beta, mu_h)

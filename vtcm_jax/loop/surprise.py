@@ -72,15 +72,15 @@ def update(model: cmgp.Model, beta, mu_h, *, alpha: float = ALPHA, form: str = "
            var_h=None, **refit_kwargs):
     """One step of the lifelong loop after exploring shape ``beta [5]`` with filter mean ``mu_h``.
 
-    Scores ``mu_h`` against the model's prior at ``beta``; if it is surprising (or the dataset is
-    empty) inserts ``(beta, mu_h)`` and refits. Returns ``(model, score, added)``. Host-level: the
-    refit runs only when the point is added. The GP sees ``superquadric.canonical(beta)``, as in
-    :func:`vtcm_jax.loop.lifelong.lifelong`.
+    Scores ``mu_h`` against the model's prior at ``beta``; if it is surprising (or the dataset
+    holds fewer than ``cmgp.warmup(model)`` objects) inserts ``(beta, mu_h)`` and refits.
+    Returns ``(model, score, added)``. Host-level: the refit runs only when the point is added.
+    The GP sees ``superquadric.canonical(beta)``, as in :func:`vtcm_jax.loop.lifelong.lifelong`.
     """
     beta = canonical(jnp.asarray(as_finite_array(beta, "beta", shape=(cmgp.D,))))
     mu_0, var_0 = cmgp.predict(model, beta)
     score = surprise(mu_h, mu_0, var_0, form=form, var_h=var_h)
-    added = bool(should_add(score, model.n, alpha=alpha))
+    added = bool(should_add(score, model.n, alpha=alpha, warmup=cmgp.warmup(model)))
     if added:
         model = cmgp.refit(cmgp.add(model, beta, mu_h), **refit_kwargs)
     return model, score, added

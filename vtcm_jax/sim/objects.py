@@ -48,6 +48,7 @@ import numpy as np
 from vtcm_jax.errors import InputError
 from vtcm_jax.io.files import file_problem
 from vtcm_jax.io.logs import MAX_FRICTION
+from vtcm_jax.sim.sensors import FT300_LSB
 
 MU_TABLE = 0.3
 _NAME = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.\-]*$")  # no leading dot: a hidden log file
@@ -335,9 +336,9 @@ SIZE_RANGE = (0.005, 0.15)
 22 cm at the object (3.4 mm a pixel) and the initial views about 50 cm."""
 MASS_MIN = 0.001
 """kg: a gram, the least mass a spec may give (the priors' and logs' least too)."""
-FORCE_MIN = 0.01
-"""N, the least sliding force ``friction m g`` a spec may ask for: the FT 300-S's 10 mN step
-(:data:`vtcm_jax.sim.sensors.FT300_LSB`); below it the pushes say nothing about the mass."""
+FORCE_MIN = FT300_LSB
+"""N, the least sliding force ``friction m g`` a spec may ask for: the FT 300-S's 10 mN step;
+below it the pushes say nothing about the mass."""
 FORCE_MAX = 30.0
 """N, the largest sliding force ``friction m g`` a spec may ask for: the pad's position servo
 (:data:`vtcm_jax.sim.scene.KP`, 20 kN/m) lags 1.5 mm behind its path there; beyond it the pad
