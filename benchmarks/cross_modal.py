@@ -67,7 +67,7 @@ def prepared(set_name, seed, cache_dir):
     return prep
 
 
-def run_one(prep, seed, *, form, alpha, cm_gp="calibrated", options=F.FilterOptions(),
+def run_one(prep, seed, *, form, alpha, cm_gp=cmgp.DEFAULT_MODEL, options=F.FilterOptions(),
             baselines=None, contact_gain=None):
     """All arms on one prepared scene; returns a flat dict of figures. ``cm_gp`` names the
     loop's CM-GP (``cmgp.MODELS``); ``contact_gain`` (if given) replaces the filter's
@@ -150,7 +150,7 @@ def main(argv=None) -> int:
                     help="every arm with the paper's literal settings (pipelines.study.LITERAL: "
                          "joint weights, plain 1/C draws, Liu-West h^2 V, contact_gain 0, the "
                          "printed surprise at --alpha, default the library's)")
-    ap.add_argument("--cm-gp", default="calibrated",
+    ap.add_argument("--cm-gp", default=cmgp.DEFAULT_MODEL,
                     choices=cmgp.LOOP_MODELS,
                     help="the loop's CM-GP model (vtcm demo --cm-gp)")
     ap.add_argument("--cache", default=None,

@@ -493,7 +493,7 @@ ARG_CASES = [
         "estimate", p[1][0], "--prior", _write(t / "pr.json", '{"X": [[1, 1, 0.03, 0.03, 0.03]], '
                                                '"y": [0.3], "model": "linear"}'),
         "--out", str(t / "r.json")], 2,
-     "model must be one of calibrated, learned-mean, density, plain", "r.json"),
+     "model must be one of calibrated, learned-mean, robust-mean, density, plain", "r.json"),
     ("simulate-out-is-file", lambda t, p: ["simulate", "--objects", _spec(t), "--out",
                                            _write(t / "f.txt", "x")], 2, "not a folder", None),
     ("demo-out-under-file", lambda t, p: ["demo", "--objects", _spec(t), "--out",

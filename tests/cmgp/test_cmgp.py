@@ -411,3 +411,73 @@ def test_density_average_learns_a_material_from_a_few_objects():
     assert float(cmgp.density_weight(dens)) > 0.9
     assert np.sqrt(np.mean(np.log(np.asarray(mu_d) / y[8:]) ** 2)) < 2 * 0.05
     assert np.mean((mu_d - y[8:]) ** 2) < 0.1 * np.mean((mu_s - y[8:]) ** 2)
+
+
+def _robust_reference(m, X, y, Xq):
+    """NumPy float64 reference of ``robust_mean=True`` at the model's fitted hyper-parameters:
+    the mean's MAP under the t prior by a grid then SciPy's bounded search, and the predictive
+    moments with its Laplace variance (Rasmussen & Williams 2006, eq. 2.42)."""
+    from scipy.optimize import minimize_scalar
+
+    centre, scale, dof = cmgp.gp.ROBUST_MEAN
+    c, ls, noise = (np.exp(np.asarray(a, np.float64))
+                    for a in (m.log_amp, m.log_length, m.log_noise))
+    feat = lambda A: np.column_stack([A[:, :2], np.log(A[:, 2:])]) / cmgp.gp.FEATURE_SCALE / ls
+    k = lambda A, B: c * np.exp(-0.5 * ((feat(A)[:, None] - feat(B)[None]) ** 2).sum(-1))
+    Ki = np.linalg.inv(k(X, X) + noise * np.eye(len(y)))
+    t0 = y - centre
+    obj = lambda b: (0.5 * (t0 - b) @ Ki @ (t0 - b)
+                     + 0.5 * (dof + 1) * np.log1p(b**2 / (dof * scale**2)))
+    grid = np.linspace(-5.0, 5.0, 20001)
+    b0 = grid[np.argmin([obj(b) for b in grid])]
+    b = minimize_scalar(obj, bounds=(b0 - 1e-3, b0 + 1e-3), method="bounded",
+                        options={"xatol": 1e-9}).x
+    one = np.ones(len(y))
+    A = one @ Ki @ one
+    v = dof * scale**2
+    curv = max((dof + 1) * (v - b**2) / (v + b**2) ** 2, 0.0)
+    Ks = k(X, Xq)
+    mu = centre + b + Ks.T @ Ki @ (t0 - b)
+    var = c - np.einsum("ij,ik,kj->j", Ks, Ki, Ks) + noise + (1 - one @ Ki @ Ks) ** 2 / (A + curv)
+    return b, mu, var
+
+
+def test_robust_mean_matches_numpy_map_and_laplace_variance():
+    """``robust_mean=True`` on 6 objects of 1.5-3 kg (far from A9's 0.5 kg): the fitted mean
+    is the MAP of the NumPy reference's profiled posterior, and the predictive mean and variance
+    at new shapes equal the reference's; before MIN_FIT objects the model is the calibrated one
+    (A9's known mean)."""
+    rng = np.random.default_rng(7)
+    X = np.column_stack([rng.uniform(0.3, 1.5, (9, 2)), rng.uniform(0.03, 0.08, (9, 3))])
+    y = rng.uniform(1.5, 3.0, 9)
+    m = cmgp.fit(X[:6], y[:6], robust_mean=True, capacity=16)
+    mu, var = cmgp.predict(m, X[6:])
+    b, want_mu, want_var = _robust_reference(m, X[:6], y[:6], X[6:])
+    np.testing.assert_allclose(float(m.y_mean) - cmgp.PRIOR_MEAN, b, rtol=2e-3, atol=1e-3)
+    assert float(m.y_mean) > 1.4  # the data, not A9, set the mean
+    np.testing.assert_allclose(mu, want_mu, rtol=2e-3)
+    np.testing.assert_allclose(var, want_var, rtol=5e-3)
+    few = cmgp.fit(X[:3], y[:3], robust_mean=True, capacity=16)
+    np.testing.assert_allclose(cmgp.predict(few, X[6:]),
+                               cmgp.predict(cmgp.fit(X[:3], y[:3], capacity=16), X[6:]),
+                               rtol=1e-5)
+    with pytest.raises(ValueError, match="robust_mean"):
+        cmgp.gp.empty(8, robust_mean=True, density=True)
+
+
+def test_robust_mean_learns_a_heavy_set_the_calibrated_gp_cannot():
+    """Objects of 1.5-3 kg whose mass shape does not predict: after 8 objects the calibrated
+    GP's predictions of 8 new shapes stay near A9's 0.5 kg, while the fitted mean's are within
+    the set's own spread (MSE under twice its variance, and a fifth of the calibrated GP's),
+    and not overconfident (mean z^2 under 3)."""
+    rng = np.random.default_rng(8)
+    X = np.column_stack([rng.uniform(0.3, 1.7, (16, 2)), rng.uniform(0.02, 0.09, (16, 3))])
+    y = rng.uniform(1.5, 3.0, 16)
+    rob = cmgp.fit(X[:8], y[:8], robust_mean=True, capacity=16)  # shares the program above
+    cal = cmgp.fit(X[:8], y[:8], capacity=16)
+    mu_r, var_r = map(np.asarray, cmgp.predict(rob, X[8:]))
+    mu_c, _ = cmgp.predict(cal, X[8:])
+    mse_r = np.mean((mu_r - y[8:]) ** 2)
+    assert mse_r < 2 * 1.5**2 / 12
+    assert mse_r < 0.2 * np.mean((np.asarray(mu_c) - y[8:]) ** 2)
+    assert np.mean((mu_r - y[8:]) ** 2 / var_r) < 3.0

@@ -32,16 +32,18 @@ def test_dataset_is_fitted_with_the_model_that_wrote_it(model, want_mu, tmp_path
     assert prior.describe()["kind"] == "cm" and len(prior.describe()["sha256"]) == 64
 
 
-def test_density_dataset_is_fitted_as_the_density_average(tmp_path):
-    """"model": "density" gives the density-averaged CM-GP of the same data."""
+@pytest.mark.parametrize("model, lo, hi", [("density", 0.1, 0.8), ("robust-mean", 1.5, 3.0)])
+def test_dataset_of_five_is_fitted_with_its_model(model, lo, hi, tmp_path):
+    """"model": "density" gives the density-averaged CM-GP of the same data, "robust-mean" the
+    fitted-mean one (5 objects: past MIN_FIT, so both differ from the calibrated GP)."""
     rng = np.random.default_rng(0)
     Xs = np.asarray(canonical(np.column_stack([rng.uniform(0.4, 1.4, (5, 2)),
                                                rng.uniform(0.03, 0.07, (5, 3))])))
-    y = rng.uniform(0.1, 0.8, 5)
+    y = rng.uniform(lo, hi, 5)
     path = str(tmp_path / "cmgp.json")
-    save_gp_dataset(path, Xs, y, extra={"model": "density"})
+    save_gp_dataset(path, Xs, y, extra={"model": model})
     mu, var = load_prior(path, default_gp="unused").for_shapes(Xs[:2])
-    want = cmgp.predict(cmgp.fit(Xs, y, density=True, capacity=cmgp.CAPACITY), Xs[:2])
+    want = cmgp.predict(cmgp.fit(Xs, y, capacity=cmgp.CAPACITY, **cmgp.MODELS[model]), Xs[:2])
     np.testing.assert_allclose(np.stack([mu, var]), np.stack(want), rtol=1e-5)
     plain = cmgp.predict(cmgp.fit(Xs, y, capacity=cmgp.CAPACITY), Xs[:2])
     assert not np.allclose(mu, plain[0], rtol=1e-3)

@@ -81,7 +81,7 @@ def test_demo_writes_summary_figures_and_gp(demo):
         assert (out / f).stat().st_size > 10_000
     gp = json.loads((out / "cmgp.json").read_text())
     assert len(gp["X"]) == sum(o["added"] for o in objs) and len(gp["X"][0]) == 5
-    assert gp["model"] == "calibrated"
+    assert gp["model"] == cmgp.DEFAULT_MODEL == "robust-mean"
 
 
 def test_simulate_then_estimate_with_the_demo_prior(demo, capsys):

@@ -91,11 +91,14 @@ def register(subparsers) -> None:
                    help="surprise threshold, in the form's units: Mahalanobis "
                         "dimensionless, NLL and Bayesian nats, literal kg^4 (default 0.5, the "
                         "documented sweep's choice)")
-    p.add_argument("--cm-gp", default="calibrated",
+    p.add_argument("--cm-gp", default=cmgp.DEFAULT_MODEL,
                    choices=tuple(cmgp.MODELS),
-                   help="CM-GP model: calibrated (mass in kg, the flat prior as the GP's prior, "
-                        "hyperpriors; default), learned-mean (the same, also learning the "
-                        "set's mean mass), density (the calibrated GP averaged with a GP of "
+                   help="CM-GP model: robust-mean (default: mass in kg, the flat prior as the "
+                        "GP's prior, hyperpriors, and from 4 objects on the set's mean mass "
+                        "fitted under a heavy-tailed prior, so sets far from 0.5 kg are "
+                        "learned), calibrated (the same with the mean fixed at 0.5 kg), "
+                        "learned-mean (the mean integrated under a Gaussian prior), "
+                        "density (the calibrated GP averaged with a GP of "
                         "ln density, kg/m^3, by their evidence: for sets where mass follows "
                         "volume) or plain (the A8 model)")
     p.add_argument("--mass-update", default="conjugate", choices=("conjugate", "liu-west"),

@@ -14,7 +14,7 @@ from vtcm_jax.cli.common import (
     check_alpha,
     progress_bar,
 )
-from vtcm_jax.cmgp import LOOP_MODELS
+from vtcm_jax.cmgp import DEFAULT_MODEL, LOOP_MODELS
 from vtcm_jax.errors import InputError, check_range, check_seed
 from vtcm_jax.io.files import check_output_dir
 
@@ -76,7 +76,7 @@ def register(subparsers) -> None:
                    help="the paper's literal settings (vtcm_jax.pipelines.study.LITERAL): joint "
                         "vision + touch weights, plain 1/C draws, contact_gain 0, the printed "
                         "surprise")
-    p.add_argument("--cm-gp", default="calibrated", choices=LOOP_MODELS,
+    p.add_argument("--cm-gp", default=DEFAULT_MODEL, choices=LOOP_MODELS,
                    help="the loop's CM-GP model, as vtcm demo --cm-gp (default calibrated)")
     p.add_argument("--seed", type=int, default=0, help="seed (integer >= 0, default 0)")
     p.set_defaults(func=run)

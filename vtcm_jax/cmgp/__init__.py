@@ -13,6 +13,7 @@ To change the kernel, edit ``_kernel`` in :mod:`vtcm_jax.cmgp.gp` (one place).
 from vtcm_jax.cmgp import api as api
 from vtcm_jax.cmgp import gp as gp
 from vtcm_jax.cmgp.api import AXIS_MAX as AXIS_MAX
+from vtcm_jax.cmgp.api import DEFAULT_MODEL as DEFAULT_MODEL
 from vtcm_jax.cmgp.api import LOOP_MODELS as LOOP_MODELS
 from vtcm_jax.cmgp.api import MASS_RANGE as MASS_RANGE
 from vtcm_jax.cmgp.api import MODELS as MODELS

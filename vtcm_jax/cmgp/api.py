@@ -31,10 +31,15 @@ _predict = jax.jit(gp.predict, static_argnames=("include_noise",))
 _lml = jax.jit(gp.log_marginal_likelihood, static_argnames=("natural",))
 
 # the named CM-GP models of the CLI (`vtcm demo --cm-gp`, cmgp.json's "model") -> fit options
-MODELS = {"calibrated": {"calibrated": True, "learn_mean": False, "density": False},
-          "learned-mean": {"calibrated": True, "learn_mean": True, "density": False},
-          "density": {"calibrated": True, "learn_mean": False, "density": True},
-          "plain": {"calibrated": False, "learn_mean": False, "density": False}}
+def _model(calibrated=True, learn_mean=False, density=False, robust_mean=False) -> dict:
+    return dict(calibrated=calibrated, learn_mean=learn_mean, density=density,
+                robust_mean=robust_mean)
+
+
+MODELS = {"calibrated": _model(), "learned-mean": _model(learn_mean=True),
+          "robust-mean": _model(robust_mean=True), "density": _model(density=True),
+          "plain": _model(calibrated=False)}
+DEFAULT_MODEL = "robust-mean"  # the CLI's (`vtcm demo`, `vtcm study`); see benchmarks/README.md
 LOOP_MODELS = tuple(m for m in MODELS if MODELS[m]["calibrated"])  # those a study compares
 
 
@@ -98,11 +103,13 @@ def refit(model: Model, *, key=None, bounds: Bounds = DEFAULT_BOUNDS, n_steps: i
 def fit(X, y, *, key=None, capacity: int = CAPACITY, calibrated: bool = True,
         additive: bool = False, log_mass: bool = False, shared_length: bool = False,
         bounds: Bounds = DEFAULT_BOUNDS, hyperprior: HyperPrior | None = None,
-        learn_mean: bool = False, density: bool = False, n_steps: int = 30) -> Model:
+        learn_mean: bool = False, density: bool = False, robust_mean: bool = False,
+        n_steps: int = 30) -> Model:
     """Fit a CM-GP to shapes ``X [n, 5]`` and masses ``y [n]`` (kg); ``n <= capacity``.
 
     Deterministic without ``key`` (restart grid); ``key`` adds random restarts. See
-    :mod:`vtcm_jax.cmgp.gp` for the models (A8, A9, ``learn_mean``, ``density``). Raises
+    :mod:`vtcm_jax.cmgp.gp` for the models (A8, A9, ``learn_mean``, ``density``,
+    ``robust_mean``). Raises
     :class:`InputError` on bad input.
     """
     X = check_shapes(as_finite_array(X, "X", shape=(None, D)), "X")
@@ -110,7 +117,8 @@ def fit(X, y, *, key=None, capacity: int = CAPACITY, calibrated: bool = True,
     if X.shape[0] > capacity:
         raise InputError(f"X: {X.shape[0]} rows exceed the capacity {capacity}")
     m = gp.empty(capacity, calibrated=calibrated, additive=additive, log_mass=log_mass,
-                 hyperprior=hyperprior, learn_mean=learn_mean, density=density)
+                 hyperprior=hyperprior, learn_mean=learn_mean, density=density,
+                 robust_mean=robust_mean)
     n = X.shape[0]
     Xp = np.zeros((capacity, D))
     Xp[:n] = X

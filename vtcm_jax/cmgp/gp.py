@@ -63,6 +63,20 @@ the default is a hierarchical model whose prior, before any data, *is* the flat 
   ``sigma_n^2`` at random, and the GP turns overconfident (mean z^2 of a held-out object of
   paper30 up to 2.5 at n = 2-3, against 1.3-1.5 with the modes; ``tests/cmgp``).
 
+**Fitted mean** (option ``robust_mean=True``, ``vtcm demo --cm-gp robust-mean``). The
+calibrated model's known mean of 0.5 kg cannot follow a set far from it: on objects of 1.5-3 kg
+its predictions stay near 0.5 kg and the misfit is called noise. Here the mean is a
+hyper-parameter under a Student-t prior (:data:`ROBUST_MEAN`: A9's mean and std, one degree of
+freedom), whose heavy tails let the data move it when they disagree with A9 and keep it near A9
+when they do not (O'Hagan 1979, "On outlier rejection phenomena in Bayes inference"). It is
+fitted jointly with ``c``, ``l`` and ``sigma_n^2`` (MAP, the mean profiled out in each
+objective by the t prior's EM fixed point), from :data:`MIN_FIT` objects on; before then the
+model is the calibrated one. Its uncertainty joins the predictive variance by the Laplace
+approximation at the MAP, as eq. 2.42 of Rasmussen & Williams (2006) does for a vague prior.
+The CLI's default (:data:`vtcm_jax.cmgp.DEFAULT_MODEL`): on household it lowers the CM arm's
+early mass MSE to 0.68x the flat prior's (calibrated 0.77x), on paper30 it matches the
+calibrated GP (1.06x against 1.05x), 2 seeds each (benchmarks/README.md).
+
 **Density average** (option ``density=True``, ``vtcm demo --cm-gp density``). Mass is density
 times volume; where one material dominates a set, the volume says most of the mass, and a GP
 over shape alone needs many objects to learn that. This model averages the calibrated GP with a
@@ -150,6 +164,11 @@ LOG_HYPERPRIOR = HyperPrior((float(np.log(0.5)), 0.5), (0.0, 1.0), (float(np.log
 # wood (350-900), plastics and filled containers (900-1400) to glass (2500) and steel shells
 # (sim/household.py's classes and sources), lie within 2 std of 500 kg/m^3 (68-3700)
 DENSITY_PRIOR = (float(np.log(500.0)), 1.0)
+# robust_mean=True: the set's mean mass has a Student-t prior (centre kg, scale kg, dof): A9's
+# mean and std, with one degree of freedom (Cauchy), the weakly informative default of Gelman
+# et al. (2008, Ann. Appl. Stat. 2, 1360) whose heavy tails let a set far from A9 move it
+ROBUST_MEAN = (PRIOR_MEAN, PRIOR_STD, 1.0)
+_IRLS_STEPS = 30  # fixed-point steps of the mean's MAP (EM for the t prior; monotone)
 
 
 class Model(NamedTuple):
@@ -175,6 +194,7 @@ class Model(NamedTuple):
     #                        finite variance (0: known) = a constant kernel term of that
     #                        variance around that mean; inf = vague GLS (eq. 2.42)
     density: Model | None = None  # the density GP averaged with this one (``density=True``)
+    robust_mean: jax.Array | None = None  # [3] ROBUST_MEAN when the mean is fitted (else None)
 
     @property
     def n(self) -> jax.Array:
@@ -189,7 +209,7 @@ def _float():
 def empty(capacity: int = CAPACITY, *, calibrated: bool = True, additive: bool = False,
           log_mass: bool = False, volume_mean: bool = False,
           hyperprior: HyperPrior | None = None, learn_mean: bool = False,
-          density: bool = False) -> Model:
+          density: bool = False, robust_mean: bool = False) -> Model:
     """An empty model of fixed ``capacity``; predicts the flat prior N(0.5, 0.25^2) (A9).
 
     ``calibrated`` (default) selects the calibrated model of the module docstring (mass in kg,
@@ -199,7 +219,9 @@ def empty(capacity: int = CAPACITY, *, calibrated: bool = True, additive: bool =
     ``hyperprior`` (calibrated only) defaults to the one of the target. ``learn_mean``
     (calibrated, mass target): the set's mean mass is learned (module docstring). ``density``
     (calibrated, mass target): the model is averaged with a GP of log density, weighted by
-    their evidence (:func:`density_weight`; module docstring).
+    their evidence (:func:`density_weight`; module docstring). ``robust_mean`` (calibrated,
+    mass target): from :data:`MIN_FIT` objects on, the mean is fitted under the Student-t
+    prior :data:`ROBUST_MEAN` (module docstring).
     """
     f = _float()
     log_target = log_mass or volume_mean
@@ -207,6 +229,8 @@ def empty(capacity: int = CAPACITY, *, calibrated: bool = True, additive: bool =
         raise ValueError("learn_mean needs the calibrated model of mass")
     if density and (log_target or not calibrated or learn_mean):
         raise ValueError("density needs the calibrated model of mass (without learn_mean)")
+    if robust_mean and (log_target or not calibrated or learn_mean or density):
+        raise ValueError("robust_mean needs the calibrated model of mass (no other option)")
     if hyperprior is None:
         hyperprior = (LOG_HYPERPRIOR if log_target else
                       LEARN_MEAN_HYPERPRIOR if learn_mean else DEFAULT_HYPERPRIOR)
@@ -229,7 +253,8 @@ def empty(capacity: int = CAPACITY, *, calibrated: bool = True, additive: bool =
         log_density=jnp.asarray(volume_mean), natural=jnp.asarray(calibrated),
         gls_mean=jnp.asarray(calibrated), hyper=jnp.asarray(hyper, f),
         mean_prior=jnp.asarray(mean_prior, f),
-        density=_density_gp(capacity) if density else None)
+        density=_density_gp(capacity) if density else None,
+        robust_mean=jnp.asarray(ROBUST_MEAN, f) if robust_mean else None)
 
 
 def _density_gp(capacity: int) -> Model:
@@ -344,6 +369,37 @@ def _mean_var(model: Model):
     return jnp.where(ok, v / model.y_std**2, 0.0)
 
 
+def _log_t(prior, b):
+    """Log density of the offset ``b`` (kg, from the centre) under the t prior ``[3]``, up to a
+    constant."""
+    _, scale, dof = prior[0], prior[1], prior[2]
+    return -0.5 * (dof + 1.0) * jnp.log1p(b**2 / (dof * scale**2))
+
+
+def _robust_offset(model: Model, log_amp, log_length, log_noise, Xs, maskf, t):
+    """MAP of the mean's offset from the t prior's centre (kg) given the hyper-parameters and
+    the targets ``t`` centred there: maximises ``-A b^2 / 2 + g b + log t(b)`` with ``A =
+    h^T K^-1 h``, ``g = h^T K^-1 t`` (``h`` the mask) by the t prior's EM fixed point ``b = g /
+    (A + (nu + 1) / (nu s^2 + b^2))``, from the likelihood's maximum ``g / A``."""
+    _, scale, dof = model.robust_mean[0], model.robust_mean[1], model.robust_mean[2]
+    K = _gp(model, log_amp, log_length, log_noise, Xs, maskf)
+    Kinv_h = K.solver.solve_triangular(K.solver.solve_triangular(maskf[:, None]), transpose=True)
+    Kinv_h = Kinv_h[:, 0]
+    A = jnp.maximum(maskf @ Kinv_h, 1e-12)
+    g = Kinv_h @ t
+    step = lambda _, b: g / (A + (dof + 1.0) / (dof * scale**2 + b**2))
+    return jax.lax.fori_loop(0, _IRLS_STEPS, step, g / A)
+
+
+def _robust_curvature(model: Model):
+    """``-d^2 log t(b) / db^2`` at the fitted offset (kg^-2), floored at 0: the prior's share
+    of the mean's precision in its Laplace approximation."""
+    _, scale, dof = model.robust_mean[0], model.robust_mean[1], model.robust_mean[2]
+    r2 = (model.y_mean - model.robust_mean[0]) ** 2
+    v = dof * scale**2
+    return jnp.maximum((dof + 1.0) * (v - r2) / (v + r2) ** 2, 0.0)
+
+
 def _lml(model: Model, log_amp, log_length, log_noise, Xs, maskf, t):
     """LML of the normalised targets of the valid rows (masked rows contribute exactly 0)."""
     lp = _gp(model, log_amp, log_length, log_noise, Xs, maskf).log_probability(t)
@@ -437,7 +493,13 @@ def refit(model: Model, *, key=None, bounds: Bounds = DEFAULT_BOUNDS, n_steps: i
 
     def loss(theta):
         z = jnp.where(h_on, (jnp.clip(theta, lo, hi) - h_mu) / jnp.where(h_on, h_sd, 1.0), 0.0)
-        return -_lml(model, *unpack(theta), Xs, maskf, t) + 0.5 * jnp.sum(z**2)
+        if model.robust_mean is None:
+            return -_lml(model, *unpack(theta), Xs, maskf, t) + 0.5 * jnp.sum(z**2)
+        # the mean's MAP for these hyper-parameters (profiled; by the envelope theorem its
+        # gradient path does not matter at the optimum, so it is not differentiated)
+        b = jax.lax.stop_gradient(_robust_offset(model, *unpack(theta), Xs, maskf, t))
+        return (-_lml(model, *unpack(theta), Xs, maskf, t - b * maskf)
+                - _log_t(model.robust_mean, b) + 0.5 * jnp.sum(z**2))
 
     opt = optax.lbfgs(linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=LS_STEPS))
     vg = optax.value_and_grad_from_state(loss)
@@ -469,6 +531,8 @@ def refit(model: Model, *, key=None, bounds: Bounds = DEFAULT_BOUNDS, n_steps: i
     thetas, losses = jax.vmap(solve)(jnp.clip(inits, lo, hi))
     best = unpack(thetas[jnp.argmin(losses)])
     fitted = model._replace(log_amp=best[0], log_length=best[1], log_noise=best[2])
+    if model.robust_mean is not None:  # the fitted mean centres the targets (natural units)
+        fitted = fitted._replace(y_mean=model.y_mean + _robust_offset(model, *best, Xs, maskf, t))
     # fewer than 2 objects (calibrated: MIN_FIT): the hyper-parameters are not identifiable (one
     # zero target drives c and sigma_n^2 to their lower bounds; 2-3 make the calibrated GP
     # overconfident), so keep the current ones (defaults: the hyperprior's modes; plain model
@@ -524,11 +588,16 @@ def predict(model: Model, Xq, *, include_noise: bool = True, sigma_min: float = 
     hKh = jnp.maximum(maskf @ Kinv_h, 1e-12)
     b = jnp.where(known, b0, (Kinv_h @ t) / hKh)
     b = jnp.where(model.gls_mean, b, 0.0)
+    if model.robust_mean is not None:  # the fitted mean is y_mean itself (natural units)
+        b = jnp.where(model.n >= MIN_FIT, 0.0, b)
     # explicit zero test diagonal: tinygp's default adds sqrt(machine eps) (3e-4 in float32)
     cond = gp.condition(t - b * maskf, (Xqs, ones), diag=0.0).gp
     mu_n, var_n = cond.loc + b, cond.variance
     Ks = gp.kernel((Xs, maskf), (Xqs, ones))  # [cap, m]
     var_n = var_n + jnp.where(model.gls_mean & ~known, (1.0 - Kinv_h @ Ks) ** 2 / hKh, 0.0)
+    if model.robust_mean is not None:  # the fitted mean's uncertainty (Laplace; eq. 2.42)
+        prec = hKh + _robust_curvature(model)
+        var_n = var_n + jnp.where(model.n >= MIN_FIT, (1.0 - Kinv_h @ Ks) ** 2 / prec, 0.0)
     if include_noise:
         var_n = var_n + jnp.exp(model.log_noise)
     var_n = jnp.maximum(var_n, 0.0)

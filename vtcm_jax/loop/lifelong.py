@@ -48,6 +48,7 @@ class LoopConfig(NamedTuple):
     calibrated: bool = True
     learn_mean: bool = False  # the CM-GP learns the set's mean mass (cmgp.empty option)
     density: bool = False  # the CM-GP is averaged with a density GP (cmgp.empty option)
+    robust_mean: bool = False  # the CM-GP fits the set's mean mass (cmgp.empty option)
 
 
 class LoopState(NamedTuple):
@@ -76,7 +77,8 @@ class LoopHistory(NamedTuple):
 def init_state(config: LoopConfig = LoopConfig()) -> LoopState:
     """The carry before the first object: two empty CM-GPs (the flat prior, A9)."""
     gp0 = cmgp.empty(config.capacity, calibrated=config.calibrated,
-                     learn_mean=config.learn_mean, density=config.density)
+                     learn_mean=config.learn_mean, density=config.density,
+                     robust_mean=config.robust_mean)
     return LoopState(gp0, gp0, jnp.int32(0))
 
 
@@ -127,15 +129,16 @@ def learn(state: LoopState, gp_beta, i, mean0, var0, mu_h, var_h, gt_mass, alpha
 def lifelong(data: LoopData, order, key, params: F.FilterParams, *, alpha=ALPHA,
              options: F.FilterOptions = F.FilterOptions(), capacity: int = cmgp.CAPACITY,
              gp_steps: int = 30, form: str = FORM, calibrated: bool = True,
-             learn_mean: bool = False, density: bool = False):
+             learn_mean: bool = False, density: bool = False, robust_mean: bool = False):
     """Run the loop over ``order [n]`` (object indices) as one ``lax.scan`` of :func:`loop_step`.
 
     Pure (jit it, or use :func:`vtcm_jax.pipelines.demo.run_loop`) and vmappable.
-    ``calibrated``, ``learn_mean`` and ``density`` pick the CM-GP model
+    ``calibrated``, ``learn_mean``, ``density`` and ``robust_mean`` pick the CM-GP model
     (:func:`vtcm_jax.cmgp.empty`); ``form`` and ``alpha`` the surprise rule. Returns
     ``(LoopHistory, final surprise GP, final all-points GP)``.
     """
-    config = LoopConfig(options, capacity, gp_steps, form, calibrated, learn_mean, density)
+    config = LoopConfig(options, capacity, gp_steps, form, calibrated, learn_mean, density,
+                        robust_mean)
     n = order.shape[0]
     # one filter key per object, not per step: with the key of the constant-prior baselines
     # every arm filters each object with the same Monte-Carlo draws, so their difference is

@@ -66,7 +66,7 @@ class CellRuns(NamedTuple):
                                     "capacity", "cm_gp"))
 def run_cell(keys, s_ln_density, sigma_force, params: F.FilterParams, alpha, contact_gain=1.0,
              *, n_objects: int, n_orders: int, steps: int, options: F.FilterOptions, form: str,
-             capacity: int, cm_gp: str = "calibrated") -> CellRuns:
+             capacity: int, cm_gp: str = cmgp.DEFAULT_MODEL) -> CellRuns:
     """One grid cell for the seeds' ``keys [S]``: one program, vmapped over seeds and orders;
     ``s_ln_density``, ``sigma_force`` (N), ``params``, ``alpha`` and the filter model's
     ``contact_gain`` (:func:`vtcm_jax.dynamics.push.make_params`; the truth always uses 1) are
@@ -134,7 +134,7 @@ def run_study(*, predictability=PREDICTABILITY, force_noise=FORCE_NOISE, seeds: 
               orders: int = 3, n_objects: int = 15, steps: int = 50, seed: int = 0,
               options: F.FilterOptions = F.FilterOptions(), form: str | None = None,
               alpha: float | None = None, params: F.FilterParams | None = None,
-              contact_gain: float = 1.0, cm_gp: str = "calibrated", progress=None) -> dict:
+              contact_gain: float = 1.0, cm_gp: str = cmgp.DEFAULT_MODEL, progress=None) -> dict:
     """The whole grid; returns the study document (settings, one record per cell). ``**LITERAL``
     gives the paper's literal settings; ``cm_gp`` names the CM-GP (:data:`cmgp.MODELS`)."""
     form = surprise.FORM if form is None else form
