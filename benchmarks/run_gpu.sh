@@ -8,7 +8,7 @@
 #   bash benchmarks/run_gpu.sh 1        # part 1 (re-estimation, CLI, EMS, roofline)
 #   bash benchmarks/run_gpu.sh 2        # part 2 (MJX robot pushes with images)
 #   bash benchmarks/run_gpu.sh 3        # part 3 (free-pusher pushes with images, filter, sweep, UKF)
-#   bash benchmarks/run_gpu.sh cross    # cross_modal.py, CM-GP density and calibrated on the same
+#   bash benchmarks/run_gpu.sh cross    # cross_modal.py, CM-GP robust-mean and calibrated on the same
 #                                       # scenes, household then paper30, seeds 0-4 (CM_MODELS,
 #                                       # CM_SETS, CM_SEEDS, CM_CACHE); results/cross_modal_<model>_<set>-gpu.json
 #   bash benchmarks/run_gpu.sh quick    # tiny sizes (a smoke test of this script, e.g. on a CPU);
@@ -77,7 +77,7 @@ elif [ "$MODE" = cross ]; then
   BACK=${OUT:-}
   OUT=
   for set in ${CM_SETS:-household paper30}; do
-    for model in ${CM_MODELS:-density calibrated}; do
+    for model in ${CM_MODELS:-robust-mean calibrated}; do
       step 480 "cross_${model}_${set}" cross_modal.py --cm-gp "$model" --sets "$set" \
         --seeds "${CM_SEEDS:-0,1,2,3,4}" --cache "${CM_CACHE:-$RES/cross_cache}" --out "$RES/cross_tmp"
       f="$RES/cross_modal_${model}_${set}-gpu.json"

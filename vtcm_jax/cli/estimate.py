@@ -37,7 +37,7 @@ version 6 has no retreat).
          cm     the CM-GP dataset written by `vtcm demo` (DEMO_OUT/cmgp.json, see --gp)
          FILE   a JSON file: {"mass_mean": kg, "mass_std": kg}, or a CM-GP dataset
                 {"X": [[eps1, eps2, ax, ay, az], ...], "y": [kg, ...], "model": M}, fitted
-                with the CM-GP model M (calibrated (default), learned-mean, robust-mean,
+                with the CM-GP model M (robust-mean, calibrated (if absent), learned-mean,
                 density or plain: the `vtcm demo --cm-gp` that wrote it)
 Output (--out, JSON, written atomically after each chunk):
   {"settings": {prior, seed, sigma_points, filter_options, noise, cloud_points, version},

@@ -77,7 +77,7 @@ def register(subparsers) -> None:
                         "vision + touch weights, plain 1/C draws, contact_gain 0, the printed "
                         "surprise")
     p.add_argument("--cm-gp", default=DEFAULT_MODEL, choices=LOOP_MODELS,
-                   help="the loop's CM-GP model, as vtcm demo --cm-gp (default calibrated)")
+                   help=f"the loop's CM-GP model, as vtcm demo --cm-gp (default {DEFAULT_MODEL})")
     p.add_argument("--seed", type=int, default=0, help="seed (integer >= 0, default 0)")
     p.set_defaults(func=run)
 
