@@ -41,6 +41,7 @@ from vtcm_jax.cmgp.gp import POPULATION_SPLIT as POPULATION_SPLIT
 from vtcm_jax.cmgp.gp import PRIOR_MEAN as PRIOR_MEAN
 from vtcm_jax.cmgp.gp import PRIOR_STD as PRIOR_STD
 from vtcm_jax.cmgp.gp import PRIOR_VAR as PRIOR_VAR
+from vtcm_jax.cmgp.gp import ROBUST_MEAN as ROBUST_MEAN
 from vtcm_jax.cmgp.gp import SIGMA_MIN as SIGMA_MIN
 from vtcm_jax.cmgp.gp import Bounds as Bounds
 from vtcm_jax.cmgp.gp import D as D
