@@ -372,19 +372,19 @@ def _mean_var(model: Model):
 def _log_t(prior, b):
     """Log density of the offset ``b`` (kg, from the centre) under the t prior ``[3]``, up to a
     constant."""
-    _, scale, dof = prior[0], prior[1], prior[2]
+    scale, dof = prior[1], prior[2]
     return -0.5 * (dof + 1.0) * jnp.log1p(b**2 / (dof * scale**2))
 
 
-def _robust_offset(model: Model, log_amp, log_length, log_noise, Xs, maskf, t):
-    """MAP of the mean's offset from the t prior's centre (kg) given the hyper-parameters and
-    the targets ``t`` centred there: maximises ``-A b^2 / 2 + g b + log t(b)`` with ``A =
-    h^T K^-1 h``, ``g = h^T K^-1 t`` (``h`` the mask) by the t prior's EM fixed point ``b = g /
-    (A + (nu + 1) / (nu s^2 + b^2))``, from the likelihood's maximum ``g / A``."""
-    _, scale, dof = model.robust_mean[0], model.robust_mean[1], model.robust_mean[2]
-    K = _gp(model, log_amp, log_length, log_noise, Xs, maskf)
-    Kinv_h = K.solver.solve_triangular(K.solver.solve_triangular(maskf[:, None]), transpose=True)
-    Kinv_h = Kinv_h[:, 0]
+def _robust_offset(prior, gp: GaussianProcess, maskf, t):
+    """MAP of the mean's offset from the t prior's centre (kg) given the GP of the fitted
+    hyper-parameters and the targets ``t`` centred there: maximises ``-A b^2 / 2 + g b +
+    log t(b)`` with ``A = h^T K^-1 h``, ``g = h^T K^-1 t`` (``h`` the mask) by the t prior's EM
+    fixed point ``b = g / (A + (nu + 1) / (nu s^2 + b^2))``, from the likelihood's maximum
+    ``g / A``. Reuses the GP's Cholesky factor."""
+    scale, dof = prior[1], prior[2]
+    solve_l = gp.solver.solve_triangular
+    Kinv_h = solve_l(solve_l(maskf[:, None]), transpose=True)[:, 0]
     A = jnp.maximum(maskf @ Kinv_h, 1e-12)
     g = Kinv_h @ t
     step = lambda _, b: g / (A + (dof + 1.0) / (dof * scale**2 + b**2))
@@ -394,15 +394,18 @@ def _robust_offset(model: Model, log_amp, log_length, log_noise, Xs, maskf, t):
 def _robust_curvature(model: Model):
     """``-d^2 log t(b) / db^2`` at the fitted offset (kg^-2), floored at 0: the prior's share
     of the mean's precision in its Laplace approximation."""
-    _, scale, dof = model.robust_mean[0], model.robust_mean[1], model.robust_mean[2]
+    scale, dof = model.robust_mean[1], model.robust_mean[2]
     r2 = (model.y_mean - model.robust_mean[0]) ** 2
     v = dof * scale**2
     return jnp.maximum((dof + 1.0) * (v - r2) / (v + r2) ** 2, 0.0)
 
 
-def _lml(model: Model, log_amp, log_length, log_noise, Xs, maskf, t):
-    """LML of the normalised targets of the valid rows (masked rows contribute exactly 0)."""
-    lp = _gp(model, log_amp, log_length, log_noise, Xs, maskf).log_probability(t)
+def _lml(model: Model, log_amp, log_length, log_noise, Xs, maskf, t, gp=None):
+    """LML of the normalised targets of the valid rows (masked rows contribute exactly 0);
+    ``gp``: the GP of these hyper-parameters, if already built."""
+    if gp is None:
+        gp = _gp(model, log_amp, log_length, log_noise, Xs, maskf)
+    lp = gp.log_probability(t)
     n_pad = maskf.shape[0] - jnp.sum(maskf)
     return lp + 0.5 * n_pad * _LOG_2PI  # tinygp counts -1/2 log 2 pi for every row
 
@@ -496,9 +499,11 @@ def refit(model: Model, *, key=None, bounds: Bounds = DEFAULT_BOUNDS, n_steps: i
         if model.robust_mean is None:
             return -_lml(model, *unpack(theta), Xs, maskf, t) + 0.5 * jnp.sum(z**2)
         # the mean's MAP for these hyper-parameters (profiled; by the envelope theorem its
-        # gradient path does not matter at the optimum, so it is not differentiated)
-        b = jax.lax.stop_gradient(_robust_offset(model, *unpack(theta), Xs, maskf, t))
-        return (-_lml(model, *unpack(theta), Xs, maskf, t - b * maskf)
+        # gradient path does not matter at the optimum, so it is not differentiated); one
+        # Cholesky factor serves the mean and the LML
+        gp = _gp(model, *unpack(theta), Xs, maskf)
+        b = jax.lax.stop_gradient(_robust_offset(model.robust_mean, gp, maskf, t))
+        return (-_lml(model, *unpack(theta), Xs, maskf, t - b * maskf, gp=gp)
                 - _log_t(model.robust_mean, b) + 0.5 * jnp.sum(z**2))
 
     opt = optax.lbfgs(linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=LS_STEPS))
@@ -532,7 +537,8 @@ def refit(model: Model, *, key=None, bounds: Bounds = DEFAULT_BOUNDS, n_steps: i
     best = unpack(thetas[jnp.argmin(losses)])
     fitted = model._replace(log_amp=best[0], log_length=best[1], log_noise=best[2])
     if model.robust_mean is not None:  # the fitted mean centres the targets (natural units)
-        fitted = fitted._replace(y_mean=model.y_mean + _robust_offset(model, *best, Xs, maskf, t))
+        b = _robust_offset(model.robust_mean, _gp(model, *best, Xs, maskf), maskf, t)
+        fitted = fitted._replace(y_mean=model.y_mean + b)
     # fewer than 2 objects (calibrated: MIN_FIT): the hyper-parameters are not identifiable (one
     # zero target drives c and sigma_n^2 to their lower bounds; 2-3 make the calibrated GP
     # overconfident), so keep the current ones (defaults: the hyperprior's modes; plain model
