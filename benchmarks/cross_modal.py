@@ -156,7 +156,12 @@ def main(argv=None) -> int:
     ap.add_argument("--cache", default=None,
                     help="folder of the prepared scenes (default --out): runs of other models "
                          "on the same scenes share it")
+    ap.add_argument("--merge", nargs="+", metavar="JSON", default=None,
+                    help="no runs: join these cross_modal.json files of one model, form and "
+                         "alpha (e.g. seeds run in separate calls) into --out's table")
     args = ap.parse_args(argv)
+    if args.merge:
+        return merge(args)
     os.makedirs(args.out, exist_ok=True)
     cache = args.cache or args.out
     os.makedirs(cache, exist_ok=True)
@@ -170,7 +175,8 @@ def main(argv=None) -> int:
     seeds = [int(s) for s in args.seeds.split(",") if s]
     sweep_seeds = [int(s) for s in args.sweep_seeds.split(",") if s]
     t0 = time.time()
-    doc = dict(machine=f"{platform.node()} ({os.cpu_count()} CPUs), {jax.devices()[0]}",
+    dev = jax.devices()[0]
+    doc = dict(machine=f"{platform.node()} ({os.cpu_count()} CPUs), {dev} ({dev.device_kind})",
                jax=jax.__version__, date=time.strftime("%Y-%m-%d"), sets=sets, seeds=seeds,
                sweep_seeds=sweep_seeds, cm_gp=args.cm_gp)
     form, alpha = args.form or S.FORM, S.ALPHA if args.alpha is None else args.alpha
@@ -217,6 +223,37 @@ def main(argv=None) -> int:
                   flush=True)
             md = write(args, doc, res, form, alpha, t0)  # after every run: a cut run keeps it
     print(md)
+    return 0
+
+
+def merge(args) -> int:
+    """Join runs of one CM-GP, form and alpha from several JSONs (one row per set and seed;
+    a seed met twice is an error) and write them as one cross_modal.json / .md."""
+    docs = []
+    for path in args.merge:
+        with open(path) as f:
+            docs.append(json.load(f))
+    keys = {(d["cm_gp"], d["form"], d["alpha"], bool(d.get("literal"))) for d in docs}
+    if len(keys) != 1:
+        raise SystemExit(f"cross_modal.py --merge: the files differ in model/form/alpha: {keys}")
+    res = {}
+    for d in docs:
+        for set_name, rows in d["results"].items():
+            have = {r["seed"] for r in res.get(set_name, [])}
+            for r in rows:
+                if r["seed"] in have:
+                    raise SystemExit(f"cross_modal.py --merge: {set_name} seed {r['seed']} twice")
+                res.setdefault(set_name, []).append(r)
+    for rows in res.values():
+        rows.sort(key=lambda r: r["seed"])
+    first = docs[0]
+    doc = {k: first[k] for k in ("machine", "jax", "date", "cm_gp", "sweep_seeds")}
+    doc.update(sets=sorted(res), seeds=sorted({r["seed"] for rs in res.values() for r in rs}),
+               merged=list(args.merge), seconds_each=[d["seconds"] for d in docs])
+    args.cm_gp, args.literal = first["cm_gp"], bool(first.get("literal"))
+    os.makedirs(args.out, exist_ok=True)
+    print(write(args, doc, res, first["form"], first["alpha"], time.time()
+                - sum(d["seconds"] for d in docs)))
     return 0
 
 
