@@ -60,10 +60,10 @@ def cached(path, make):
     return out
 
 
-def rounds_of(set_name, seed, segment, cache):
+def rounds_of(set_name, seed, segment, cache, only=None):
     """Every arm's rounds on one scene (cached) with pushes of ``segment`` s:
-    ``{"stable": Rounds, "stable_seq": Rounds, "info_seq": Rounds}``, gt masses, the scene as
-    seen."""
+    ``{"stable": Rounds, "stable_seq": Rounds, "info_seq": Rounds}`` (or the keys ``only``),
+    gt masses, the scene as seen."""
     rounds = SEGMENTS[segment]
     specs = load_objects(set_name)
     seen = cached(os.path.join(cache, f"seen-{set_name}-{seed}.pkl"),
@@ -81,14 +81,13 @@ def rounds_of(set_name, seed, segment, cache):
         print(f"  {set_name} seed {seed} {choice} x{r}: {time.time() - t:.0f} s", flush=True)
         return out
 
-    arms = {
-        "stable": cached(os.path.join(cache, f"r-{set_name}-{seed}-stable.pkl"),
-                         lambda: go("stable", 1, X.PUSH_S)),
-        "stable_seq": cached(os.path.join(cache, f"r-{set_name}-{seed}-stable{tag}.pkl"),
-                             lambda: go("stable", rounds, segment)),
-        "info_seq": cached(os.path.join(cache, f"r-{set_name}-{seed}-info{tag}.pkl"),
-                           lambda: go("info", rounds, segment)),
+    made = {  # arm -> (cache file, what makes it)
+        "stable": ("stable", lambda: go("stable", 1, X.PUSH_S)),
+        "stable_seq": (f"stable{tag}", lambda: go("stable", rounds, segment)),
+        "info_seq": (f"info{tag}", lambda: go("info", rounds, segment)),
     }
+    arms = {arm: cached(os.path.join(cache, f"r-{set_name}-{seed}-{name}.pkl"), make)
+            for arm, (name, make) in made.items() if only is None or arm in only}
     return arms, np.array([s.mass for s in specs]), seen
 
 
@@ -102,6 +101,30 @@ def metrics(seq: Q.Sequence, gt) -> dict:
                 stopped=float(np.mean(seq.stopped)),
                 t10_s=float(np.mean(np.where(np.isfinite(t10), t10, full))),
                 converged=float(np.mean(np.isfinite(t10))))
+
+
+def stop_bound(rounds: Q.Rounds, gt, slack: float = 1.1) -> dict:
+    """What stopping could save on one push at best, knowing the truth. ``E`` = ``slack`` x the
+    full push's median final error (the issue's accuracy bar). ``oracle``: each object stops at
+    the first filter step from which its error stays <= E for good, so every object meets the
+    bar; ``median``: the least mean robot time of any rule whose median final error is <= E (the
+    half of the objects that reach E soonest stop there; the rest are not pushed at all, so the
+    bound is loose). Robot times (s) are means over objects, beside the full push's."""
+    seq = Q.apply_stop(rounds)
+    err = np.abs(seq.mass_mean - gt[:, None]) / gt[:, None]  # [n, T+1]
+    n, T1 = err.shape
+    e_full = float(np.median(err[:, -1]))
+    within = err <= slack * e_full
+    stays = np.flip(np.logical_and.accumulate(np.flip(within, 1), 1), 1)  # within from t on
+    t_good = np.where(stays.any(1), np.argmax(stays, 1), T1 - 1)
+    t_first = np.where(within.any(1), np.argmax(within, 1), T1 - 1)
+    full = float(np.mean(seq.robot_time_s))
+    oracle = float(np.mean(Q.robot_time(t_good * seq.dt, 1, rounds.approach_s)))
+    pushed = np.sort(t_first)[: (n + 1) // 2]
+    median = float(np.sum(Q.robot_time(pushed * seq.dt, 1, rounds.approach_s)) / n)
+    return dict(median_rel_err_full=e_full, bar=slack * e_full, robot_time_full_s=full,
+                oracle_robot_time_s=oracle, oracle_ratio=oracle / full,
+                median_bound_robot_time_s=median, median_bound_ratio=median / full)
 
 
 def evaluate(arms, gt, stop_std) -> dict:
@@ -270,6 +293,9 @@ def main(argv=None) -> int:
                     help="push length (s) with --stop-std")
     ap.add_argument("--out", default=os.path.join(os.environ.get("TMPDIR", "/tmp"), "vtcm-bench",
                                                   "active_push"))
+    ap.add_argument("--bound", action="store_true",
+                    help="only the stable single push on --seeds and what stopping could save "
+                         "on it knowing the truth (stop_bound): active_push_bound.{json,md}")
     a = ap.parse_args(argv)
     os.makedirs(a.out, exist_ok=True)
     cache = os.path.join(a.out, "cache")
@@ -277,6 +303,8 @@ def main(argv=None) -> int:
     ints = lambda s: [int(x) for x in s.split(",") if x]
     sets = a.sets.split(",")
     t0 = time.time()
+    if a.bound:
+        return bound_main(a, sets, ints(a.seeds), cache, t0)
     stop_std, segment = a.stop_std, a.segment
     if stop_std is None:
         tune = {seg: [rounds_of(s, seed, seg, cache)[:2] for s in sets
@@ -312,6 +340,40 @@ def main(argv=None) -> int:
     with open(os.path.join(a.out, "active_push.md"), "w") as f:
         f.write(md + "\n")
     figure(res, os.path.join(a.out, "active_push.png"))
+    print(md)
+    print(f"{time.time() - t0:.0f} s -> {a.out}")
+    return 0
+
+
+def bound_main(a, sets, seeds, cache, t0) -> int:
+    """``--bound``: :func:`stop_bound` per set and seed, means over seeds."""
+    res = {}
+    for s in sets:
+        runs = []
+        for seed in seeds:
+            arms, gt, _ = rounds_of(s, seed, X.PUSH_S, cache, only=("stable",))
+            runs.append(dict(stop_bound(arms["stable"], gt), seed=seed))
+        res[s] = dict(runs=runs, mean={k: float(np.mean([r[k] for r in runs]))
+                                       for k in runs[0] if k != "seed"})
+    lines = ["| set | seeds | median error, one 5 s push | bar (1.1x) | robot time (s) | "
+             "oracle stop: robot time (s), / full | median-only bound (s), / full |",
+             "|" + "---|" * 7]
+    for s, r in res.items():
+        m = r["mean"]
+        lines.append(
+            f"| {s} | {len(r['runs'])} | {100 * m['median_rel_err_full']:.2f} % | "
+            f"{100 * m['bar']:.2f} % | {m['robot_time_full_s']:.2f} | "
+            f"{m['oracle_robot_time_s']:.2f}, {m['oracle_ratio']:.2f} | "
+            f"{m['median_bound_robot_time_s']:.2f}, {m['median_bound_ratio']:.2f} |")
+    md = "\n".join(lines)
+    doc = dict(results=res, seconds=time.time() - t0, machine=platform.node(),
+               cpu_count=os.cpu_count(), backend=jax.default_backend(), jax=jax.__version__,
+               date=time.strftime("%Y-%m-%d %H:%M"))
+    for name, text in (("active_push_bound.json", json.dumps(doc, indent=1)),
+                       ("active_push_bound.md", md + "\n")):
+        with open(os.path.join(a.out, name + ".tmp"), "w") as f:
+            f.write(text)
+        os.replace(os.path.join(a.out, name + ".tmp"), os.path.join(a.out, name))
     print(md)
     print(f"{time.time() - t0:.0f} s -> {a.out}")
     return 0
