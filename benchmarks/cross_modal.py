@@ -92,6 +92,10 @@ def run_one(prep, seed, *, form, alpha, cm_gp=cmgp.DEFAULT_MODEL, options=F.Filt
     arms = {"cm": np.asarray(hist.mass_mean), "flat": baselines[0][order],
             "set": baselines[1][order]}
     out = {a: report.arm_metrics(m, gt[order], dt) for a, m in arms.items()}
+    early = np.arange(arms["cm"].shape[1]) * dt <= report.EARLY_S + 1e-9
+    for a, m in arms.items():  # per object in visiting order: where the prior pays (positions)
+        out[a]["mse_early_objects"] = [
+            float(v) for v in np.mean((m[:, early] - gt[order][:, None]) ** 2, 1)]
     j = min(AT, n) - 1
     out.update(
         gp_mse_surprise=float(hist.gp_mse_surprise[j]), gp_mse_all=float(hist.gp_mse_all[j]),
@@ -115,6 +119,30 @@ def choose(rows):
 
 def _mean(rows, f):
     return float(np.mean([f(r) for r in rows]))
+
+
+POSITIONS = ((1, 1), (2, 4), (5, 12), (13, 10**6))  # visiting positions, 1-based, inclusive
+
+
+def by_position(res) -> str:
+    """Early MSE per arm over blocks of visiting positions (means over objects and seeds), from
+    the runs that hold ``mse_early_objects``: what the prior gives before and after the GP has
+    seen a few objects."""
+    lines = ["| set | positions | early MSE cm / flat / set (kg^2) | cm/flat, cm/set |",
+             "|" + "---|" * 4]
+    for set_name, rows in res.items():
+        rows = [r for r in rows if "mse_early_objects" in r["cm"]]
+        if not rows:
+            continue
+        n = len(rows[0]["cm"]["mse_early_objects"])
+        for a, b in POSITIONS:
+            if a > n:
+                break
+            e = {arm: float(np.mean([r[arm]["mse_early_objects"][a - 1:b] for r in rows]))
+                 for arm in ("cm", "flat", "set")}
+            lines.append(f"| {set_name} | {a}-{min(b, n)} | {e['cm']:.4g} / {e['flat']:.4g} / "
+                         f"{e['set']:.4g} | {e['cm'] / e['flat']:.2f}, {e['cm'] / e['set']:.2f} |")
+    return "\n".join(lines) if len(lines) > 2 else ""
 
 
 def table(res) -> str:
@@ -267,6 +295,8 @@ def write(args, doc, res, form, alpha, t0) -> str:
           f"{doc['jax']}, {doc['date']}, {doc['seconds']:.0f} s (with the preparation of "
           "scenes not in the cache).\n\n"
           + table(res) + "\n")
+    if pos := by_position(res):
+        md += "\nBy visiting position:\n\n" + pos + "\n"
     for name, text in (("cross_modal.json", json.dumps(doc, indent=1)), ("cross_modal.md", md)):
         tmp = os.path.join(args.out, name + ".tmp")
         with open(tmp, "w") as f:
