@@ -104,26 +104,40 @@ def metrics(seq: Q.Sequence, gt) -> dict:
 
 
 def stop_bound(rounds: Q.Rounds, gt, slack: float = 1.1) -> dict:
-    """What stopping could save on one push at best, knowing the truth. ``E`` = ``slack`` x the
-    full push's median final error (the issue's accuracy bar). ``oracle``: each object stops at
-    the first filter step from which its error stays <= E for good, so every object meets the
-    bar; ``median``: the least mean robot time of any rule whose median final error is <= E (the
-    half of the objects that reach E soonest stop there; the rest are not pushed at all, so the
-    bound is loose). Robot times (s) are means over objects, beside the full push's."""
+    """What stopping could save on one push at best, knowing the truth; robot times (s) are
+    means over objects, beside the full push's. The estimate is held from the stop on, so an
+    object's final error is its error at the stop.
+
+    * ``first``: each object stops at the first filter step at which its error is within
+      ``slack`` x its own error after the full push: a lower bound for any rule that keeps
+      every object within that factor of what the full push gives it (the oracle stops at
+      lucky crossings, which no rule can see);
+    * ``good``: the same, but at the first step from which the error stays within for good;
+    * ``median``: a lower bound for any rule whose median final error is within ``slack`` x the
+      full push's median (the issue's criterion): only ceil(n/2) objects need to be within
+      that bar, so the ones that get there soonest are pushed, the rest not at all (objects
+      within it at the prior cost nothing)."""
     seq = Q.apply_stop(rounds)
-    err = np.abs(seq.mass_mean - gt[:, None]) / gt[:, None]  # [n, T+1]
+    err = np.abs(seq.mass_mean - gt[:, None]) / gt[:, None]  # [n, T+1], index k: k dt of contact
     n, T1 = err.shape
     e_full = float(np.median(err[:, -1]))
-    within = err <= slack * e_full
-    stays = np.flip(np.logical_and.accumulate(np.flip(within, 1), 1), 1)  # within from t on
-    t_good = np.where(stays.any(1), np.argmax(stays, 1), T1 - 1)
-    t_first = np.where(within.any(1), np.argmax(within, 1), T1 - 1)
+
+    def first_step(ok):  # [n, T+1] bool -> first True step (the last step if none)
+        return np.where(ok.any(1), np.argmax(ok, 1), T1 - 1)
+
+    own = err <= slack * err[:, -1:]
+    stays = np.flip(np.logical_and.accumulate(np.flip(own, 1), 1), 1)  # within from k on
+    cost = lambda k: Q.robot_time(k * seq.dt, 1, rounds.approach_s)
     full = float(np.mean(seq.robot_time_s))
-    oracle = float(np.mean(Q.robot_time(t_good * seq.dt, 1, rounds.approach_s)))
-    pushed = np.sort(t_first)[: (n + 1) // 2]
-    median = float(np.sum(Q.robot_time(pushed * seq.dt, 1, rounds.approach_s)) / n)
+    first = float(np.mean(cost(first_step(own))))
+    good = float(np.mean(cost(first_step(stays))))
+    bar = err <= slack * e_full
+    c = np.where(bar[:, 0], 0.0, cost(first_step(bar)))
+    c = np.where(bar.any(1), c, np.inf)  # never within the bar: never one of the half
+    median = float(np.sum(np.sort(c)[: (n + 1) // 2]) / n)
     return dict(median_rel_err_full=e_full, bar=slack * e_full, robot_time_full_s=full,
-                oracle_robot_time_s=oracle, oracle_ratio=oracle / full,
+                first_robot_time_s=first, first_ratio=first / full,
+                good_robot_time_s=good, good_ratio=good / full,
                 median_bound_robot_time_s=median, median_bound_ratio=median / full)
 
 
@@ -355,16 +369,17 @@ def bound_main(a, sets, seeds, cache, t0) -> int:
             runs.append(dict(stop_bound(arms["stable"], gt), seed=seed))
         res[s] = dict(runs=runs, mean={k: float(np.mean([r[k] for r in runs]))
                                        for k in runs[0] if k != "seed"})
-    lines = ["| set | seeds | median error, one 5 s push | bar (1.1x) | robot time (s) | "
-             "oracle stop: robot time (s), / full | median-only bound (s), / full |",
-             "|" + "---|" * 7]
+    lines = ["| set | seeds | median error, one 5 s push | robot time (s) | each object within "
+             "1.1x its own: first crossing (s), / full | for good (s), / full | median within "
+             "1.1x (bar) | median bound (s), / full |", "|" + "---|" * 8]
     for s, r in res.items():
         m = r["mean"]
         lines.append(
             f"| {s} | {len(r['runs'])} | {100 * m['median_rel_err_full']:.2f} % | "
-            f"{100 * m['bar']:.2f} % | {m['robot_time_full_s']:.2f} | "
-            f"{m['oracle_robot_time_s']:.2f}, {m['oracle_ratio']:.2f} | "
-            f"{m['median_bound_robot_time_s']:.2f}, {m['median_bound_ratio']:.2f} |")
+            f"{m['robot_time_full_s']:.2f} | {m['first_robot_time_s']:.2f}, "
+            f"{m['first_ratio']:.2f} | {m['good_robot_time_s']:.2f}, {m['good_ratio']:.2f} | "
+            f"{100 * m['bar']:.2f} % | {m['median_bound_robot_time_s']:.2f}, "
+            f"{m['median_bound_ratio']:.2f} |")
     md = "\n".join(lines)
     doc = dict(results=res, seconds=time.time() - t0, machine=platform.node(),
                cpu_count=os.cpu_count(), backend=jax.default_backend(), jax=jax.__version__,

@@ -131,16 +131,16 @@ def by_position(res) -> str:
     lines = ["| set | positions | early MSE cm / flat / set (kg^2) | cm/flat, cm/set |",
              "|" + "---|" * 4]
     for set_name, rows in res.items():
-        rows = [r for r in rows if "mse_early_objects" in r["cm"]]
-        if not rows:
-            continue
+        if not all("mse_early_objects" in r["cm"] for r in rows):
+            continue  # older runs hold no per-object figures: no block over fewer seeds
         n = len(rows[0]["cm"]["mse_early_objects"])
         for a, b in POSITIONS:
             if a > n:
                 break
             e = {arm: float(np.mean([r[arm]["mse_early_objects"][a - 1:b] for r in rows]))
                  for arm in ("cm", "flat", "set")}
-            lines.append(f"| {set_name} | {a}-{min(b, n)} | {e['cm']:.4g} / {e['flat']:.4g} / "
+            span = f"{a}" if min(b, n) == a else f"{a}-{min(b, n)}"
+            lines.append(f"| {set_name} | {span} | {e['cm']:.4g} / {e['flat']:.4g} / "
                          f"{e['set']:.4g} | {e['cm'] / e['flat']:.2f}, {e['cm'] / e['set']:.2f} |")
     return "\n".join(lines) if len(lines) > 2 else ""
 
@@ -261,22 +261,25 @@ def merge(args) -> int:
     for path in args.merge:
         with open(path) as f:
             docs.append(json.load(f))
-    keys = {(d["cm_gp"], d["form"], d["alpha"], bool(d.get("literal"))) for d in docs}
+    same = ("cm_gp", "form", "alpha", "literal", "machine", "jax")
+    keys = {tuple(json.dumps(d.get(k)) for k in same) for d in docs}
     if len(keys) != 1:
-        raise SystemExit(f"cross_modal.py --merge: the files differ in model/form/alpha: {keys}")
+        raise SystemExit(f"cross_modal.py --merge: the files differ in {', '.join(same)}: "
+                         f"{sorted(keys)}")
     res = {}
     for d in docs:
         for set_name, rows in d["results"].items():
-            have = {r["seed"] for r in res.get(set_name, [])}
             for r in rows:
-                if r["seed"] in have:
+                if r["seed"] in {q["seed"] for q in res.get(set_name, [])}:
                     raise SystemExit(f"cross_modal.py --merge: {set_name} seed {r['seed']} twice")
                 res.setdefault(set_name, []).append(r)
     for rows in res.values():
         rows.sort(key=lambda r: r["seed"])
     first = docs[0]
-    doc = {k: first[k] for k in ("machine", "jax", "date", "cm_gp", "sweep_seeds")}
-    doc.update(sets=sorted(res), seeds=sorted({r["seed"] for rs in res.values() for r in rs}),
+    doc = {k: first[k] for k in same + ("sweep_seeds",) if k in first}
+    dates = sorted({d["date"] for d in docs})
+    doc.update(date=dates[0] if len(dates) == 1 else f"{dates[0]} to {dates[-1]}",
+               sets=sorted(res), seeds=sorted({r["seed"] for rs in res.values() for r in rs}),
                merged=list(args.merge), seconds_each=[d["seconds"] for d in docs])
     args.cm_gp, args.literal = first["cm_gp"], bool(first.get("literal"))
     os.makedirs(args.out, exist_ok=True)
