@@ -54,8 +54,15 @@ GRID = {"mahalanobis": (0.25, 0.5, 1.0), "bayesian": (2.0, 3.0, 4.0)}
 MAX_DATA = 0.6  # the issue's bound on the surprise GP's data use
 
 
+def set_label(set_name: str) -> str:
+    """A built-in set's name, or a spec file's stem (its cache files and table rows)."""
+    return os.path.splitext(os.path.basename(set_name))[0]
+
+
 def prepared(set_name, seed, cache_dir):
-    path = os.path.join(cache_dir, f"prep-{set_name}-{seed}.pkl")
+    """The scene of set ``set_name`` (a built-in name or a JSON spec path) and ``seed``,
+    prepared as ``vtcm demo`` does, cached in ``cache_dir``."""
+    path = os.path.join(cache_dir, f"prep-{set_label(set_name)}-{seed}.pkl")
     if os.path.exists(path):
         with open(path, "rb") as f:
             return pickle.load(f)
@@ -117,6 +124,19 @@ def choose(rows):
     return (best[1], best[2]) if best else (S.FORM, S.ALPHA)
 
 
+def sweep_table(rows) -> str:
+    """Per (form, alpha) of the sweep: the means :func:`choose` ranks by, over all its runs."""
+    lines = ["| form, alpha | surprise / all-points GP MSE | data used | early CM / flat |",
+             "|" + "---|" * 4]
+    for (form, alpha), runs in rows.items():
+        lines.append(
+            f"| {form} {alpha:g} | "
+            f"{np.mean([r['gp_mse_surprise'] / r['gp_mse_all'] for r in runs]):.2f} | "
+            f"{100 * np.mean([r['data_used_final'] for r in runs]):.0f} % | "
+            f"{np.mean([r['cm']['mse_early'] / r['flat']['mse_early'] for r in runs]):.2f} |")
+    return "\n".join(lines)
+
+
 def _mean(rows, f):
     return float(np.mean([f(r) for r in rows]))
 
@@ -167,7 +187,8 @@ def table(res) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--sets", default="paper30,household")
+    ap.add_argument("--sets", default="paper30,household",
+                    help="comma-separated built-in set names or JSON spec paths (--objects)")
     ap.add_argument("--seeds", default="0,1,2,3,4")
     ap.add_argument("--sweep-seeds", default="", help="seeds of the surprise sweep (not reported)")
     ap.add_argument("--out", default=os.path.join(os.environ.get("TMPDIR", "/tmp"), "vtcm-bench",
@@ -229,6 +250,7 @@ def main(argv=None) -> int:
         if args.form is None:
             form, alpha = choose(rows)
         doc["sweep"] = [dict(form=f, alpha=a, runs=rs) for (f, a), rs in rows.items()]
+        print(sweep_table(rows) + f"\nchosen: {form} alpha {alpha:g}", file=sys.stderr, flush=True)
     lit = {}
     if args.literal:
         from vtcm_jax.pipelines.study import LITERAL
@@ -239,12 +261,13 @@ def main(argv=None) -> int:
                               contact_gain=LITERAL["contact_gain"])
     doc.update(form=form, alpha=alpha)
     res = {}
+    md = write(args, doc, res, form, alpha, t0)  # the sweep's, if no seeds are reported
     for set_name in sets:
         for seed in seeds:
             prep = prepared(set_name, seed, cache)
             r, _ = run_one(prep, seed, form=form, alpha=alpha, **lit, **gp_kw)
             r["seed"] = seed
-            res.setdefault(set_name, []).append(r)
+            res.setdefault(set_label(set_name), []).append(r)
             print(f"{set_name} seed {seed}: early cm/flat {r['cm']['mse_early']:.4g}/"
                   f"{r['flat']['mse_early']:.4g}, GP@15 {r['gp_mse_surprise']:.4g}/"
                   f"{r['gp_mse_all']:.4g}, z2 {r['gp_calibration_z2']:.2f}", file=sys.stderr,
