@@ -62,9 +62,11 @@ def spec() -> dict:
     return {"objects": out}
 
 
-def gp_check(doc, subsets=((0, 1, 2, 3), (0, 4, 8, 12), tuple(range(8)))):
-    """Per subset of objects: the default CM-GP (robust-mean) fitted to their true shapes and
-    masses; RMS error, mean predictive std and mean z^2 on the other objects."""
+def gp_check(doc, model=None, subsets=((0, 1, 2, 3), (0, 4, 8, 12), tuple(range(8)))):
+    """Per subset of objects: the CM-GP ``model`` (``cmgp.MODELS``; default the CLI's) fitted
+    to their true shapes and masses; RMS error, mean predictive std and mean z^2 on the other
+    objects, beside the RMS error of the subset's geometric-mean density x each other object's
+    volume."""
     import jax.numpy as jnp
 
     from vtcm_jax import cmgp
@@ -75,15 +77,19 @@ def gp_check(doc, subsets=((0, 1, 2, 3), (0, 4, 8, 12), tuple(range(8)))):
     B = canonical(jnp.asarray([s.beta for s in specs], jnp.float32))
     m = np.array([s.mass for s in specs])
     for idx in subsets:
-        g = cmgp.empty(16, **cmgp.MODELS[cmgp.DEFAULT_MODEL])
+        g = cmgp.empty(16, **cmgp.MODELS[model or cmgp.DEFAULT_MODEL])
         for i in idx:
             g = cmgp.add(g, B[i], float(m[i]))
         mu, var = (np.asarray(v, np.float64) for v in cmgp.predict(cmgp.refit(g), B))
         rest = np.setdiff1d(np.arange(len(m)), idx)
         err = mu[rest] - m[rest]
         rms, sd = np.sqrt(np.mean(err ** 2)), np.mean(np.sqrt(var[rest]))
+        vol = np.array([shape_volume(sp) for sp in specs])
+        rho = np.exp(np.mean(np.log(m[list(idx)] / vol[list(idx)])))
+        ref = np.sqrt(np.mean((rho * vol[rest] - m[rest]) ** 2))
         print(f"  fitted on {list(idx)}: the others' RMS error {rms:.3f} kg, mean std "
-              f"{sd:.3f} kg, mean z^2 {np.mean(err ** 2 / var[rest]):.2f}")
+              f"{sd:.3f} kg, mean z^2 {np.mean(err ** 2 / var[rest]):.2f}; density x volume: "
+              f"{ref:.3f} kg")
 
 
 def main(argv=None) -> int:
@@ -91,6 +97,7 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=os.path.join(os.environ.get("TMPDIR", "/tmp"),
                                                   "printed15.json"))
     ap.add_argument("--check-gp", action="store_true", help="gp_check on the set")
+    ap.add_argument("--model", default=None, help="the CM-GP of --check-gp (cmgp.MODELS)")
     a = ap.parse_args(argv)
     doc = spec()
     tmp = a.out + ".tmp"
@@ -103,7 +110,7 @@ def main(argv=None) -> int:
     for o in doc["objects"]:
         print(f"  {o['name']}: {o['mass']:.3f} kg")
     if a.check_gp:
-        gp_check(doc)
+        gp_check(doc, a.model)
     return 0
 
 
