@@ -38,6 +38,7 @@ import numpy as np
 
 from vtcm_jax import cmgp
 from vtcm_jax import filter as F
+from vtcm_jax.io.files import atomic_write, write_json_atomic
 from vtcm_jax.pipelines import demo as X
 from vtcm_jax.pipelines import report
 from vtcm_jax.pipelines import sequential as Q
@@ -384,11 +385,12 @@ def bound_main(a, sets, seeds, cache, t0) -> int:
     doc = dict(results=res, seconds=time.time() - t0, machine=platform.node(),
                cpu_count=os.cpu_count(), backend=jax.default_backend(), jax=jax.__version__,
                date=time.strftime("%Y-%m-%d %H:%M"))
-    for name, text in (("active_push_bound.json", json.dumps(doc, indent=1)),
-                       ("active_push_bound.md", md + "\n")):
-        with open(os.path.join(a.out, name + ".tmp"), "w") as f:
-            f.write(text)
-        os.replace(os.path.join(a.out, name + ".tmp"), os.path.join(a.out, name))
+    write_json_atomic(os.path.join(a.out, "active_push_bound.json"), doc)
+    def write_md(tmp):
+        with open(tmp, "w") as f:
+            f.write(md + "\n")
+
+    atomic_write(os.path.join(a.out, "active_push_bound.md"), write_md)
     print(md)
     print(f"{time.time() - t0:.0f} s -> {a.out}")
     return 0

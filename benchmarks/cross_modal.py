@@ -99,7 +99,7 @@ def run_one(prep, seed, *, form, alpha, cm_gp=cmgp.DEFAULT_MODEL, options=F.Filt
     arms = {"cm": np.asarray(hist.mass_mean), "flat": baselines[0][order],
             "set": baselines[1][order]}
     out = {a: report.arm_metrics(m, gt[order], dt) for a, m in arms.items()}
-    early = np.arange(arms["cm"].shape[1]) * dt <= report.EARLY_S + 1e-9
+    early = report.early_mask(arms["cm"].shape[1], dt)
     for a, m in arms.items():  # per object in visiting order: where the prior pays (positions)
         out[a]["mse_early_objects"] = [
             float(v) for v in np.mean((m[:, early] - gt[order][:, None]) ** 2, 1)]
@@ -277,24 +277,34 @@ def main(argv=None) -> int:
     return 0
 
 
+def _merge_error(msg: str):
+    """Bad ``--merge`` input: one line on stderr, exit status 2."""
+    print(f"cross_modal.py --merge: {msg}", file=sys.stderr)
+    raise SystemExit(2)
+
+
 def merge(args) -> int:
     """Join runs of one CM-GP, form and alpha from several JSONs (one row per set and seed;
     a seed met twice is an error) and write them as one cross_modal.json / .md."""
     docs = []
     for path in args.merge:
-        with open(path) as f:
-            docs.append(json.load(f))
+        try:
+            with open(path) as f:
+                docs.append(json.load(f))
+        except (OSError, ValueError) as e:
+            _merge_error(f"cannot read {path}: {e}")
+        if not isinstance(docs[-1], dict) or "results" not in docs[-1]:
+            _merge_error(f"{path} is not a cross_modal.json")
     same = ("cm_gp", "form", "alpha", "literal", "machine", "jax")
     keys = {tuple(json.dumps(d.get(k)) for k in same) for d in docs}
     if len(keys) != 1:
-        raise SystemExit(f"cross_modal.py --merge: the files differ in {', '.join(same)}: "
-                         f"{sorted(keys)}")
+        _merge_error(f"the files differ in {', '.join(same)}: {sorted(keys)}")
     res = {}
     for d in docs:
         for set_name, rows in d["results"].items():
             for r in rows:
                 if r["seed"] in {q["seed"] for q in res.get(set_name, [])}:
-                    raise SystemExit(f"cross_modal.py --merge: {set_name} seed {r['seed']} twice")
+                    _merge_error(f"{set_name} seed {r['seed']} twice")
                 res.setdefault(set_name, []).append(r)
     for rows in res.values():
         rows.sort(key=lambda r: r["seed"])

@@ -18,11 +18,11 @@ objects, and how it predicts the others (no filter, no scene).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 
 import numpy as np
 
+from vtcm_jax.io.files import write_json_atomic
 from vtcm_jax.sim import objects as O
 from vtcm_jax.sim.household import shape_volume
 
@@ -76,6 +76,7 @@ def gp_check(doc, model=None, subsets=((0, 1, 2, 3), (0, 4, 8, 12), tuple(range(
     specs = parse_spec(doc)
     B = canonical(jnp.asarray([s.beta for s in specs], jnp.float32))
     m = np.array([s.mass for s in specs])
+    vol = np.array([shape_volume(sp) for sp in specs])
     for idx in subsets:
         g = cmgp.empty(16, **cmgp.MODELS[model or cmgp.DEFAULT_MODEL])
         for i in idx:
@@ -84,7 +85,6 @@ def gp_check(doc, model=None, subsets=((0, 1, 2, 3), (0, 4, 8, 12), tuple(range(
         rest = np.setdiff1d(np.arange(len(m)), idx)
         err = mu[rest] - m[rest]
         rms, sd = np.sqrt(np.mean(err ** 2)), np.mean(np.sqrt(var[rest]))
-        vol = np.array([shape_volume(sp) for sp in specs])
         rho = np.exp(np.mean(np.log(m[list(idx)] / vol[list(idx)])))
         ref = np.sqrt(np.mean((rho * vol[rest] - m[rest]) ** 2))
         print(f"  fitted on {list(idx)}: the others' RMS error {rms:.3f} kg, mean std "
@@ -100,10 +100,7 @@ def main(argv=None) -> int:
     ap.add_argument("--model", default=None, help="the CM-GP of --check-gp (cmgp.MODELS)")
     a = ap.parse_args(argv)
     doc = spec()
-    tmp = a.out + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(doc, f, indent=1)
-    os.replace(tmp, a.out)
+    write_json_atomic(a.out, doc)
     m = np.array([o["mass"] for o in doc["objects"]])
     print(f"{len(m)} objects, mass {m.min():.3f}-{m.max():.3f} kg, mean {m.mean():.3f}, "
           f"std {m.std():.3f} (flat prior N(0.5, 0.25^2)) -> {a.out}")

@@ -74,8 +74,8 @@ objective by the t prior's EM fixed point), from :data:`MIN_FIT` objects on; bef
 model is the calibrated one. Its uncertainty joins the predictive variance by the Laplace
 approximation at the MAP, as eq. 2.42 of Rasmussen & Williams (2006) does for a vague prior.
 The CLI's default (:data:`vtcm_jax.cmgp.DEFAULT_MODEL`): on household it lowers the CM arm's
-early mass MSE to 0.68x the flat prior's (calibrated 0.77x), on paper30 it matches the
-calibrated GP (1.06x against 1.05x), 2 seeds each (benchmarks/README.md).
+early mass MSE to 0.75x the flat prior's (calibrated 0.81x), on paper30 it matches the
+calibrated GP (1.05x), 5 seeds on one H200 (benchmarks/README.md).
 
 **Density average** (option ``density=True``, ``vtcm demo --cm-gp density``). Mass is density
 times volume; where one material dominates a set, the volume says most of the mass, and a GP
@@ -600,10 +600,11 @@ def predict(model: Model, Xq, *, include_noise: bool = True, sigma_min: float = 
     cond = gp.condition(t - b * maskf, (Xqs, ones), diag=0.0).gp
     mu_n, var_n = cond.loc + b, cond.variance
     Ks = gp.kernel((Xs, maskf), (Xqs, ones))  # [cap, m]
-    var_n = var_n + jnp.where(model.gls_mean & ~known, (1.0 - Kinv_h @ Ks) ** 2 / hKh, 0.0)
-    if model.robust_mean is not None:  # the fitted mean's uncertainty (Laplace; eq. 2.42)
+    r2 = (1.0 - Kinv_h @ Ks) ** 2  # the mean's share of each prediction, squared (eq. 2.42)
+    var_n = var_n + jnp.where(model.gls_mean & ~known, r2 / hKh, 0.0)
+    if model.robust_mean is not None:  # the fitted mean's uncertainty (Laplace at the MAP)
         prec = hKh + _robust_curvature(model)
-        var_n = var_n + jnp.where(model.n >= MIN_FIT, (1.0 - Kinv_h @ Ks) ** 2 / prec, 0.0)
+        var_n = var_n + jnp.where(model.n >= MIN_FIT, r2 / prec, 0.0)
     if include_noise:
         var_n = var_n + jnp.exp(model.log_noise)
     var_n = jnp.maximum(var_n, 0.0)

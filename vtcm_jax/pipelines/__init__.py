@@ -49,6 +49,7 @@ from vtcm_jax.pipelines.report import TOLERANCE as TOLERANCE
 from vtcm_jax.pipelines.report import arm_metrics as arm_metrics
 from vtcm_jax.pipelines.report import calibration as calibration
 from vtcm_jax.pipelines.report import converge_time as converge_time
+from vtcm_jax.pipelines.report import early_mask as early_mask
 from vtcm_jax.pipelines.report import figures as figures
 from vtcm_jax.pipelines.report import order_spread as order_spread
 from vtcm_jax.pipelines.report import summary as summary

@@ -32,6 +32,11 @@ def converge_time(mass_mean, gt, dt, *, tol: float = TOLERANCE):
     return np.where(last_bad == T1 - 1, np.nan, t)
 
 
+def early_mask(n_steps: int, dt: float) -> np.ndarray:
+    """``[n_steps]`` bool: the filter steps (index 0: the prior) with ``t <= EARLY_S``."""
+    return np.arange(n_steps) * dt <= EARLY_S + 1e-9
+
+
 def arm_metrics(mass_mean, gt, dt: float) -> dict:
     """Accuracy of one arm: ``mass_mean [n, T+1]`` (index 0: the prior), ``gt [n]`` kg.
 
@@ -42,7 +47,7 @@ def arm_metrics(mass_mean, gt, dt: float) -> dict:
     """
     m, gt = np.asarray(mass_mean, np.float64), np.asarray(gt, np.float64)
     curve = np.mean((m - gt[:, None]) ** 2, axis=0)
-    early = np.arange(curve.shape[0]) * dt <= EARLY_S + 1e-9
+    early = early_mask(curve.shape[0], dt)
     t = converge_time(m, gt, dt)
     return dict(
         mass_mse=[float(v) for v in curve],
