@@ -22,6 +22,7 @@ import os
 
 import numpy as np
 
+from vtcm_jax import cmgp
 from vtcm_jax.io.files import write_json_atomic
 from vtcm_jax.sim import objects as O
 from vtcm_jax.sim.household import shape_volume
@@ -69,7 +70,6 @@ def gp_check(doc, model=None, subsets=((0, 1, 2, 3), (0, 4, 8, 12), tuple(range(
     volume."""
     import jax.numpy as jnp
 
-    from vtcm_jax import cmgp
     from vtcm_jax.geometry.superquadric import canonical
     from vtcm_jax.sim.objects import parse_spec
 
@@ -97,7 +97,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=os.path.join(os.environ.get("TMPDIR", "/tmp"),
                                                   "printed15.json"))
     ap.add_argument("--check-gp", action="store_true", help="gp_check on the set")
-    ap.add_argument("--model", default=None, help="the CM-GP of --check-gp (cmgp.MODELS)")
+    ap.add_argument("--model", default=None, choices=tuple(cmgp.MODELS),
+                    help="the CM-GP of --check-gp (default the CLI's)")
     a = ap.parse_args(argv)
     doc = spec()
     write_json_atomic(a.out, doc)
