@@ -50,8 +50,11 @@ AT = 15  # objects after which the GP's MSE is compared (the issue's figure)
 # thresholds per form on its own scale: Mahalanobis is chi^2_1 under a calibrated prior; the KL
 # of a sharp posterior from a prior k times wider is about ln k - 1/2 nats; the NLL is shifted by
 # 1/2 ln(2 pi sigma_0^2), about -1 to -2 for priors of 0.05-0.3 kg
-GRID = {"mahalanobis": (0.25, 0.5, 1.0), "bayesian": (2.0, 3.0, 4.0)}
-MAX_DATA = 0.6  # the issue's bound on the surprise GP's data use
+GRID = {"mahalanobis": (0.125, 0.25, 0.5, 1.0), "bayesian": (2.0, 3.0, 4.0)}
+# the issue's bound on the surprise GP's data use, per set: it bounds household's (paper30's
+# target has none); a sweep without a bounded set bounds every set by DEFAULT_MAX_DATA
+MAX_DATA = {"household": 0.6}
+DEFAULT_MAX_DATA = 0.6
 
 
 def set_label(set_name: str) -> str:
@@ -113,13 +116,20 @@ def run_one(prep, seed, *, form, alpha, cm_gp=cmgp.DEFAULT_MODEL, options=F.Filt
 
 def choose(rows):
     """The rule, fixed before the sweep ran: among (form, alpha) whose surprise GP used at most
-    60 % of the objects by the end (mean over sweep runs), the lowest mean ratio of the surprise
-    GP's MSE after 15 objects to the all-points GP's; ties go to less data."""
+    :data:`MAX_DATA` of the objects by the end on each bounded set (mean over its sweep runs;
+    every set at :data:`DEFAULT_MAX_DATA` when none is bounded), the lowest mean ratio, over
+    all runs, of the surprise GP's MSE after 15 objects to the all-points GP's; ties go to less
+    data. Each run names its ``set`` (:func:`set_label`)."""
+    sets = {r["set"] for runs in rows.values() for r in runs}
+    bounds = {s: b for s, b in MAX_DATA.items() if s in sets} or dict.fromkeys(
+        sets, DEFAULT_MAX_DATA)
     best = None
     for (form, alpha), runs in rows.items():
+        ok = all(np.mean([r["data_used_final"] for r in runs if r["set"] == s]) <= b
+                 for s, b in bounds.items())
         used = np.mean([r["data_used_final"] for r in runs])
         ratio = np.mean([r["gp_mse_surprise"] / r["gp_mse_all"] for r in runs])
-        if used <= MAX_DATA and (best is None or (ratio, used) < best[0]):
+        if ok and (best is None or (ratio, used) < best[0]):
             best = ((ratio, used), form, alpha)
     return (best[1], best[2]) if best else (S.FORM, S.ALPHA)
 
@@ -239,6 +249,7 @@ def main(argv=None) -> int:
                     for a in alphas:
                         r, base = run_one(prep, seed, form=f, alpha=a, baselines=base,
                                           **gp_kw)
+                        r["set"] = set_label(set_name)
                         rows.setdefault((f, a), []).append(r)
                         print(f"sweep {set_name} seed {seed} {f} alpha {a:g}: GP@15 "
                               f"{r['gp_mse_surprise']:.4g}/{r['gp_mse_all']:.4g}, data "
