@@ -97,7 +97,7 @@ def run_one(prep, seed, *, form, alpha, cm_gp=cmgp.DEFAULT_MODEL, options=F.Filt
         baselines = (np.asarray(flat.means[:, :, 3]), np.asarray(cset.means[:, :, 3]))
     cap = max(8, 1 << int(np.ceil(np.log2(n))))
     hist, _, _ = X.run_loop(data, jnp.arange(n), k_filter, params, alpha=alpha, options=options,
-                            capacity=cap, form=form, **cmgp.MODELS[cm_gp])
+                            capacity=cap, form=form, cm_gp=cm_gp)
     order = np.asarray(hist.order)
     arms = {"cm": np.asarray(hist.mass_mean), "flat": baselines[0][order],
             "set": baselines[1][order]}

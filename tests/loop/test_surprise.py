@@ -94,12 +94,13 @@ def test_density_loop_adds_its_first_min_fit_objects_then_by_surprise():
     betas = jnp.asarray(np.column_stack([rng.uniform(0.4, 1.4, (6, 2)),
                                          rng.uniform(0.03, 0.07, (6, 3))]), jnp.float32)
     gt = jnp.full(6, 0.3)
-    for density, want in ((True, [True] * 4 + [False] * 2), (False, [True] + [False] * 5)):
-        cfg = lifelong.LoopConfig(capacity=8, gp_steps=5, density=density)
+    for model, want in (("density", [True] * 4 + [False] * 2),
+                        ("calibrated", [True] + [False] * 5)):
+        cfg = lifelong.LoopConfig(capacity=8, gp_steps=5, cm_gp=model)
         state, added = lifelong.init_state(cfg), []
         for i in range(6):
             mean0, var0 = predict(state.gp_surprise, betas[i])
             state, row = learn(state, betas, i, mean0, var0, mean0, 1e-4, gt, 0.5, config=cfg)
             added.append(bool(row["added"]))
-        assert added == want, (density, added)
+        assert added == want, (model, added)
         assert int(state.gp_all.n) == 6 and int(state.gp_surprise.n) == sum(want)

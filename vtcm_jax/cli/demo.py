@@ -165,7 +165,7 @@ def run(args) -> int:
     opts = F.FilterOptions(n_sigma=args.sigma_points, mass_update=args.mass_update)
     form = args.surprise or S.FORM
     alpha = S.ALPHA if args.alpha is None else args.alpha
-    loop_kw = dict(options=opts, capacity=cap, form=form, **cmgp.MODELS[args.cm_gp])
+    loop_kw = dict(options=opts, capacity=cap, form=form, cm_gp=args.cm_gp)
     key = jax.random.PRNGKey(args.seed)
     # the same filter key for both arms: common random numbers (pipelines.demo.run_loop)
     k_filter, k_orders = jax.random.split(key)

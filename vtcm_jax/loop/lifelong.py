@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 
 from vtcm_jax.cmgp import gp as cmgp
+from vtcm_jax.cmgp.api import DEFAULT_MODEL, MODELS
 from vtcm_jax.filter import dual as F
 from vtcm_jax.filter.estimator import InteractionModel, estimate
 from vtcm_jax.geometry.superquadric import canonical
@@ -38,17 +39,15 @@ class LoopData(NamedTuple):
 
 
 class LoopConfig(NamedTuple):
-    """Static choices of the loop (hashable): the filter's options, the GP's capacity, model
-    and refit budget, and the surprise form (:mod:`vtcm_jax.loop.surprise`)."""
+    """Static choices of the loop (hashable): the filter's options, the GP's capacity and refit
+    budget, the surprise form (:mod:`vtcm_jax.loop.surprise`) and the CM-GP model, a name of
+    :data:`vtcm_jax.cmgp.MODELS` (default the CLI's, :data:`vtcm_jax.cmgp.DEFAULT_MODEL`)."""
 
     options: F.FilterOptions = F.FilterOptions()
     capacity: int = cmgp.CAPACITY
     gp_steps: int = 30
     form: str = FORM
-    calibrated: bool = True
-    learn_mean: bool = False  # the CM-GP learns the set's mean mass (cmgp.empty option)
-    density: bool = False  # the CM-GP is averaged with a density GP (cmgp.empty option)
-    robust_mean: bool = False  # the CM-GP fits the set's mean mass (cmgp.empty option)
+    cm_gp: str = DEFAULT_MODEL
 
 
 class LoopState(NamedTuple):
@@ -76,9 +75,9 @@ class LoopHistory(NamedTuple):
 
 def init_state(config: LoopConfig = LoopConfig()) -> LoopState:
     """The carry before the first object: two empty CM-GPs (the flat prior, A9)."""
-    gp0 = cmgp.empty(config.capacity, calibrated=config.calibrated,
-                     learn_mean=config.learn_mean, density=config.density,
-                     robust_mean=config.robust_mean)
+    if config.cm_gp not in MODELS:
+        raise ValueError(f"cm_gp {config.cm_gp!r} is not one of {', '.join(MODELS)}")
+    gp0 = cmgp.empty(config.capacity, **MODELS[config.cm_gp])
     return LoopState(gp0, gp0, jnp.int32(0))
 
 
@@ -128,17 +127,14 @@ def learn(state: LoopState, gp_beta, i, mean0, var0, mu_h, var_h, gt_mass, alpha
 
 def lifelong(data: LoopData, order, key, params: F.FilterParams, *, alpha=ALPHA,
              options: F.FilterOptions = F.FilterOptions(), capacity: int = cmgp.CAPACITY,
-             gp_steps: int = 30, form: str = FORM, calibrated: bool = True,
-             learn_mean: bool = False, density: bool = False, robust_mean: bool = False):
+             gp_steps: int = 30, form: str = FORM, cm_gp: str = DEFAULT_MODEL):
     """Run the loop over ``order [n]`` (object indices) as one ``lax.scan`` of :func:`loop_step`.
 
-    Pure (jit it, or use :func:`vtcm_jax.pipelines.demo.run_loop`) and vmappable.
-    ``calibrated``, ``learn_mean``, ``density`` and ``robust_mean`` pick the CM-GP model
-    (:func:`vtcm_jax.cmgp.empty`); ``form`` and ``alpha`` the surprise rule. Returns
-    ``(LoopHistory, final surprise GP, final all-points GP)``.
+    Pure (jit it, or use :func:`vtcm_jax.pipelines.demo.run_loop`) and vmappable. ``cm_gp``
+    names the CM-GP model (:data:`vtcm_jax.cmgp.MODELS`); ``form`` and ``alpha`` the surprise
+    rule. Returns ``(LoopHistory, final surprise GP, final all-points GP)``.
     """
-    config = LoopConfig(options, capacity, gp_steps, form, calibrated, learn_mean, density,
-                        robust_mean)
+    config = LoopConfig(options, capacity, gp_steps, form, cm_gp)
     n = order.shape[0]
     # one filter key per object, not per step: with the key of the constant-prior baselines
     # every arm filters each object with the same Monte-Carlo draws, so their difference is

@@ -29,8 +29,7 @@ from vtcm_jax.sim import dataset, rollout, sensors, views
 from vtcm_jax.util import sharding
 from vtcm_jax.util.padding import capacity, fixed_size_cloud
 
-_LOOP_STATIC = ("options", "capacity", "gp_steps", "form", "calibrated", "learn_mean",
-                "density", "robust_mean")
+_LOOP_STATIC = ("options", "capacity", "gp_steps", "form", "cm_gp")
 
 run_loop = jax.jit(lifelong, static_argnames=_LOOP_STATIC)
 """The lifelong loop (:func:`vtcm_jax.loop.lifelong.lifelong`), compiled: a public entry point."""
@@ -40,16 +39,13 @@ _run_orders = jax.jit(lifelong_orders, static_argnames=_LOOP_STATIC)
 
 def run_orders(data: LoopData, orders, keys, params: F.FilterParams, *, alpha=ALPHA,
                options: F.FilterOptions = F.FilterOptions(), capacity: int = cmgp.CAPACITY,
-               gp_steps: int = 30, form: str = FORM, calibrated: bool = True,
-               learn_mean: bool = False, density: bool = False, robust_mean: bool = False):
+               gp_steps: int = 30, form: str = FORM, cm_gp: str = cmgp.DEFAULT_MODEL):
     """``K`` visiting orders at once (:func:`vtcm_jax.loop.lifelong.lifelong_orders` over
     ``orders [K, n]``, ``keys [K]``), compiled; with several devices the orders are split over
     them (:mod:`vtcm_jax.util.sharding`)."""
     def fn(orders, keys, data, params, alpha):
         return _run_orders(data, orders, keys, params, alpha=alpha, options=options,
-                           capacity=capacity, gp_steps=gp_steps, form=form,
-                           calibrated=calibrated, learn_mean=learn_mean, density=density,
-                           robust_mean=robust_mean)
+                           capacity=capacity, gp_steps=gp_steps, form=form, cm_gp=cm_gp)
 
     shared = (data, params, jnp.float32(alpha))
     if jax.device_count() > 1:

@@ -86,7 +86,7 @@ def run_cell(keys, s_ln_density, sigma_force, params: F.FilterParams, alpha, con
         # one filter key for every order and arm: common random numbers (loop.lifelong)
         hist, _, _ = jax.vmap(lambda o: lifelong(
             data, o, k_filter, params, alpha=alpha, options=options, capacity=capacity,
-            form=form, **cmgp.MODELS[cm_gp]))(orders)
+            form=form, cm_gp=cm_gp))(orders)
         flat = flat_baseline(data, k_filter, params, options=options)
         gt = truth.mass
         var = jnp.maximum(jnp.var(gt), 1e-6)
