@@ -481,3 +481,96 @@ def test_robust_mean_learns_a_heavy_set_the_calibrated_gp_cannot():
     assert mse_r < 2 * 1.5**2 / 12
     assert mse_r < 0.2 * np.mean((np.asarray(mu_c) - y[8:]) ** 2)
     assert np.mean((mu_r - y[8:]) ** 2 / var_r) < 3.0
+
+
+def _volume_reference(m, X, y, Xq):
+    """NumPy float64 reference of ``volume_basis=True`` at the model's fitted hyper-parameters:
+    the mean ``b + rho V`` (V in litres) at the MAP of the t prior on ``b`` and the Gaussian
+    prior on ``rho`` (SciPy), the predictive moments with the coefficients' Laplace variance
+    (Rasmussen & Williams 2006, eq. 2.42 with a prior), and the Laplace log evidence; with the
+    log evidence by quadrature over ``(b, rho)`` beside it."""
+    from scipy.optimize import minimize
+    from scipy.special import gammaln
+
+    centre, scale, dof = cmgp.gp.ROBUST_MEAN
+    mu_r, sd_r = cmgp.gp.VOLUME_SLOPE_PRIOR
+    c, ls, noise = (np.exp(np.asarray(a, np.float64))
+                    for a in (m.log_amp, m.log_length, m.log_noise))
+    feat = lambda A: np.column_stack([A[:, :2], np.log(A[:, 2:])]) / cmgp.gp.FEATURE_SCALE / ls
+    k = lambda A, B: c * np.exp(-0.5 * ((feat(A)[:, None] - feat(B)[None]) ** 2).sum(-1))
+    Ky = k(X, X) + noise * np.eye(len(y))
+    Ki = np.linalg.inv(Ky)
+    H = np.stack([np.ones(len(y)), 1e3 * _sq_volume(X)])
+    Hq = np.stack([np.ones(len(Xq)), 1e3 * _sq_volume(Xq)])
+    t0 = y - centre
+    log_t = lambda b: (gammaln((dof + 1) / 2) - gammaln(dof / 2)
+                       - 0.5 * np.log(dof * np.pi * scale**2)
+                       - 0.5 * (dof + 1) * np.log1p(b**2 / (dof * scale**2)))
+    log_n = lambda r: -0.5 * ((r - mu_r) / sd_r) ** 2 - 0.5 * np.log(2 * np.pi * sd_r**2)
+    _, logdet = np.linalg.slogdet(Ky)
+    lik = lambda beta: (-0.5 * (t0 - beta @ H) @ Ki @ (t0 - beta @ H) - 0.5 * logdet
+                        - 0.5 * len(y) * np.log(2 * np.pi))
+    post = lambda beta: lik(beta) + log_t(beta[0]) + log_n(beta[1])
+    beta = minimize(lambda b: -post(b), np.linalg.solve(H @ Ki @ H.T, H @ Ki @ t0),
+                    method="BFGS", options={"gtol": 1e-10}).x
+    v = dof * scale**2
+    curv = max((dof + 1) * (v - beta[0] ** 2) / (v + beta[0] ** 2) ** 2, 0.0)
+    P = H @ Ki @ H.T + np.diag([curv, sd_r**-2])
+    Ks = k(X, Xq)
+    R = Hq - H @ Ki @ Ks
+    mu = centre + beta @ Hq + Ks.T @ Ki @ (t0 - beta @ H)
+    var = (c - np.einsum("ij,ik,kj->j", Ks, Ki, Ks) + noise
+           + np.einsum("ij,ik,kj->j", R, np.linalg.inv(P), R))
+    laplace = post(beta) + np.log(2 * np.pi) - 0.5 * np.linalg.slogdet(P)[1]
+    # quadrature: +-8 posterior std around the MAP on a 401^2 grid
+    sd = np.sqrt(np.diag(np.linalg.inv(P)))
+    gb, gr = (np.linspace(b - 8 * s, b + 8 * s, 401) for b, s in zip(beta, sd, strict=True))
+    grid = np.stack(np.meshgrid(gb, gr, indexing="ij"), -1).reshape(-1, 2)
+    r = t0[None] - grid @ H  # [401^2, n] residuals
+    lp = (-0.5 * np.einsum("gi,ij,gj->g", r, Ki, r) - 0.5 * logdet
+          - 0.5 * len(y) * np.log(2 * np.pi) + log_t(grid[:, 0]) + log_n(grid[:, 1]))
+    quad = lp.max() + np.log(np.exp(lp - lp.max()).sum() * (gb[1] - gb[0]) * (gr[1] - gr[0]))
+    return beta, mu, var, laplace, quad
+
+
+def test_volume_basis_matches_numpy_map_laplace_variance_and_evidence():
+    """``volume_basis=True`` on 6 objects whose mass is 0.6 kg/L x volume: the fitted ``(b,
+    rho)`` are the NumPy reference's MAP, the predictive moments at new shapes equal the
+    reference's, and the Laplace log evidence (:func:`cmgp.gp._log_evidence`) equals the
+    reference's and is within 0.05 nats of quadrature over the coefficients."""
+    rng = np.random.default_rng(11)
+    X = np.column_stack([rng.uniform(0.3, 1.5, (9, 2)), rng.uniform(0.03, 0.08, (9, 3))])
+    y = 600.0 * _sq_volume(X) * np.exp(0.05 * rng.standard_normal(9))
+    m = cmgp.fit(X[:6], y[:6], robust_mean=True, volume_basis=True, capacity=16)
+    mu, var = cmgp.predict(m, X[6:])
+    beta, want_mu, want_var, laplace, quad = _volume_reference(m, X[:6], y[:6], X[6:])
+    np.testing.assert_allclose(float(m.y_mean) - cmgp.PRIOR_MEAN, beta[0], atol=2e-3)
+    np.testing.assert_allclose(float(m.volume_slope), beta[1], rtol=5e-3)
+    np.testing.assert_allclose(mu, want_mu, rtol=2e-3)
+    np.testing.assert_allclose(var, want_var, rtol=1e-2)
+    np.testing.assert_allclose(float(cmgp.gp._log_evidence(m)), laplace, atol=2e-2)
+    assert abs(laplace - quad) < 0.05
+    with pytest.raises(ValueError, match="volume_basis"):
+        cmgp.gp.empty(8, volume_basis=True)
+
+
+def test_volume_average_weighs_the_volume_model_by_evidence():
+    """``volume_average=True`` on 10 objects: where mass is 0.5 kg/L x volume (5 % scatter) the
+    volume model's weight exceeds 0.9 and the held-out MSE is under a fifth of the robust-mean
+    GP's; where mass ignores volume (uniform 0.1-1 kg) the weight stays under 1/2. Before
+    MIN_FIT objects the average is the calibrated GP."""
+    rng = np.random.default_rng(12)
+    X = np.column_stack([rng.uniform(0.3, 1.7, (20, 2)), rng.uniform(0.03, 0.09, (20, 3))])
+    kw = dict(robust_mean=True, capacity=16)
+    y = 500.0 * _sq_volume(X) * np.exp(0.05 * rng.standard_normal(20))
+    avg = cmgp.fit(X[:10], y[:10], volume_average=True, **kw)
+    rob = cmgp.fit(X[:10], y[:10], **kw)
+    assert float(cmgp.density_weight(avg)) > 0.9
+    mse = lambda g: np.mean((np.asarray(cmgp.predict(g, X[10:])[0]) - y[10:]) ** 2)
+    assert mse(avg) < 0.2 * mse(rob)
+    flat = cmgp.fit(X[:10], rng.uniform(0.1, 1.0, 10), volume_average=True, **kw)
+    assert float(cmgp.density_weight(flat)) < 0.5
+    few = cmgp.fit(X[:3], y[:3], volume_average=True, **kw)
+    np.testing.assert_allclose(cmgp.predict(few, X[10:]),
+                               cmgp.predict(cmgp.fit(X[:3], y[:3], capacity=16), X[10:]),
+                               rtol=1e-5)

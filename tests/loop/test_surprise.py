@@ -48,7 +48,7 @@ def test_threshold_and_first_object():
 
 def test_update_adds_first_then_only_surprising_objects():
     beta = np.array([1.0, 1.0, 0.05, 0.04, 0.03])
-    m = cmgp.empty(8)
+    m = cmgp.empty(8, calibrated=False)  # the plain A8 GP: only its first is always added
     m, s0, a0 = surprise.update(m, beta, 0.5)  # prior mean: zero surprise, added anyway (A9)
     assert a0 and float(s0) == 0.0 and int(m.n) == 1
     mu, var = cmgp.predict(m, beta)
@@ -78,10 +78,11 @@ def test_bayesian_surprise_is_the_kl_divergence_numerically():
         surprise.surprise(0.5, 0.5, 0.0625, form="bayesian")
 
 
-def test_density_loop_adds_its_first_min_fit_objects_then_by_surprise():
-    """The lifelong loop's learn step with the density-averaged CM-GP: its first MIN_FIT (4)
-    objects join the surprise GP even when unsurprising (the filter returns the prior mean),
-    after which an unsurprising object does not; the calibrated GP adds only its first."""
+def test_calibrated_loop_adds_its_first_min_fit_objects_then_by_surprise():
+    """The lifelong loop's learn step with a calibrated CM-GP (the density average, the default
+    robust-mean): its first MIN_FIT (4) objects join the surprise GP even when unsurprising (the
+    filter returns the prior mean), after which an unsurprising object does not; the plain A8
+    GP adds only its first (A9)."""
     import jax
     import jax.numpy as jnp
 
@@ -95,7 +96,8 @@ def test_density_loop_adds_its_first_min_fit_objects_then_by_surprise():
                                          rng.uniform(0.03, 0.07, (6, 3))]), jnp.float32)
     gt = jnp.full(6, 0.3)
     for model, want in (("density", [True] * 4 + [False] * 2),
-                        ("calibrated", [True] + [False] * 5)):
+                        ("robust-mean", [True] * 4 + [False] * 2),
+                        ("plain", [True] + [False] * 5)):
         cfg = lifelong.LoopConfig(capacity=8, gp_steps=5, cm_gp=model)
         state, added = lifelong.init_state(cfg), []
         for i in range(6):

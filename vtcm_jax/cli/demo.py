@@ -99,8 +99,10 @@ def register(subparsers) -> None:
                         "learned), calibrated (the same with the mean fixed at 0.5 kg), "
                         "learned-mean (the mean integrated under a Gaussian prior), "
                         "density (the calibrated GP averaged with a GP of "
-                        "ln density, kg/m^3, by their evidence: for sets where mass follows "
-                        "volume) or plain (the A8 model)")
+                        "ln density, kg/m^3, by their evidence), volume-mean (robust-mean "
+                        "whose mean is b + rho x volume, rho in kg/L), volume-average "
+                        "(robust-mean and volume-mean averaged by their evidence: for sets "
+                        "where mass follows volume) or plain (the A8 model)")
     p.add_argument("--mass-update", default="conjugate", choices=("conjugate", "liu-west"),
                    help="filter mass update: conjugate (Rao-Blackwellised, default) or liu-west")
     p.add_argument(

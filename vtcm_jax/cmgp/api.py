@@ -31,13 +31,16 @@ _predict = jax.jit(gp.predict, static_argnames=("include_noise",))
 _lml = jax.jit(gp.log_marginal_likelihood, static_argnames=("natural",))
 
 # the named CM-GP models of the CLI (`vtcm demo --cm-gp`, cmgp.json's "model") -> fit options
-def _model(calibrated=True, learn_mean=False, density=False, robust_mean=False) -> dict:
+def _model(calibrated=True, learn_mean=False, density=False, robust_mean=False,
+           volume_basis=False, volume_average=False) -> dict:
     return dict(calibrated=calibrated, learn_mean=learn_mean, density=density,
-                robust_mean=robust_mean)
+                robust_mean=robust_mean, volume_basis=volume_basis, volume_average=volume_average)
 
 
 MODELS = {"calibrated": _model(), "learned-mean": _model(learn_mean=True),
           "robust-mean": _model(robust_mean=True), "density": _model(density=True),
+          "volume-mean": _model(robust_mean=True, volume_basis=True),
+          "volume-average": _model(robust_mean=True, volume_average=True),
           "plain": _model(calibrated=False)}
 DEFAULT_MODEL = "robust-mean"  # the CLI's (`vtcm demo`, `vtcm study`); see benchmarks/README.md
 LOOP_MODELS = tuple(m for m in MODELS if MODELS[m]["calibrated"])  # those a study compares
@@ -104,7 +107,7 @@ def fit(X, y, *, key=None, capacity: int = CAPACITY, calibrated: bool = True,
         additive: bool = False, log_mass: bool = False, shared_length: bool = False,
         bounds: Bounds = DEFAULT_BOUNDS, hyperprior: HyperPrior | None = None,
         learn_mean: bool = False, density: bool = False, robust_mean: bool = False,
-        n_steps: int = 30) -> Model:
+        volume_basis: bool = False, volume_average: bool = False, n_steps: int = 30) -> Model:
     """Fit a CM-GP to shapes ``X [n, 5]`` and masses ``y [n]`` (kg); ``n <= capacity``.
 
     Deterministic without ``key`` (restart grid); ``key`` adds random restarts. See
@@ -118,7 +121,8 @@ def fit(X, y, *, key=None, capacity: int = CAPACITY, calibrated: bool = True,
         raise InputError(f"X: {X.shape[0]} rows exceed the capacity {capacity}")
     m = gp.empty(capacity, calibrated=calibrated, additive=additive, log_mass=log_mass,
                  hyperprior=hyperprior, learn_mean=learn_mean, density=density,
-                 robust_mean=robust_mean)
+                 robust_mean=robust_mean, volume_basis=volume_basis,
+                 volume_average=volume_average)
     n = X.shape[0]
     Xp = np.zeros((capacity, D))
     Xp[:n] = X

@@ -92,6 +92,18 @@ prior's, against 0.53-0.66x with the default. Not the default, because on the bu
 where volume says little, it costs: 0.83x against 0.77x (household) and 1.30x against 1.05x
 (paper30) on 2 seeds (benchmarks/README.md).
 
+**Volume mean** (option ``volume_basis=True`` with ``robust_mean``, ``vtcm demo --cm-gp
+volume-mean``). Mass is density times volume, so the fitted mean is ``b + rho V(beta)`` (V in
+litres): a second basis function of the GP's mean (Rasmussen & Williams 2006, Sec. 2.7), fitted
+jointly with ``b`` from :data:`MIN_FIT` objects on, ``b`` under the t prior, ``rho`` under the
+Gaussian :data:`VOLUME_SLOPE_PRIOR` (DENSITY_PRIOR's moments), their uncertainty in the
+predictive variance by the Laplace approximation. Unlike an RBF over log semi-axes, it
+extrapolates "heavier when larger" to sizes not yet seen, and learns a one-material set from a
+few objects; on sets where volume says little it costs (paper30, benchmarks/README.md).
+**Volume average** (``volume_average=True``, ``vtcm demo --cm-gp volume-average``): the
+robust-mean GP and its volume-mean twin averaged by their Laplace evidence
+(:func:`density_weight`), so the volume term is used where the masses seen support it.
+
 The log-mass variant (``log_mass=True``) has a constant mean estimated by generalised least
 squares with a vague prior, its uncertainty added to the predictive variance (Rasmussen &
 Williams 2006, Sec. 2.7, eq. 2.42), and ln-unit hyperpriors (:data:`LOG_HYPERPRIOR`: ``c``
@@ -168,6 +180,9 @@ DENSITY_PRIOR = (float(np.log(500.0)), 1.0)
 # mean and std, with one degree of freedom (Cauchy), the weakly informative default of Gelman
 # et al. (2008, Ann. Appl. Stat. 2, 1360) whose heavy tails let a set far from A9 move it
 ROBUST_MEAN = (PRIOR_MEAN, PRIOR_STD, 1.0)
+# volume_basis=True: Gaussian prior (mean, std), kg/L, of the mean's slope in the volume: the
+# moments of DENSITY_PRIOR's log-normal (median 0.5 kg/L, ln-sd 1: mean 0.82, std 1.08 kg/L)
+VOLUME_SLOPE_PRIOR = (0.5 * float(np.exp(0.5)), 0.5 * float(np.sqrt(np.expm1(1.0) * np.e)))
 _IRLS_STEPS = 30  # fixed-point steps of the mean's MAP (EM for the t prior; monotone)
 
 
@@ -195,6 +210,8 @@ class Model(NamedTuple):
     #                        variance around that mean; inf = vague GLS (eq. 2.42)
     density: Model | None = None  # the density GP averaged with this one (``density=True``)
     robust_mean: jax.Array | None = None  # [3] ROBUST_MEAN when the mean is fitted (else None)
+    volume_slope: jax.Array | None = None  # [] kg/L, the fitted mean's slope in V(beta)
+    #                                        (``volume_basis=True``; else None)
 
     @property
     def n(self) -> jax.Array:
@@ -209,7 +226,8 @@ def _float():
 def empty(capacity: int = CAPACITY, *, calibrated: bool = True, additive: bool = False,
           log_mass: bool = False, volume_mean: bool = False,
           hyperprior: HyperPrior | None = None, learn_mean: bool = False,
-          density: bool = False, robust_mean: bool = False) -> Model:
+          density: bool = False, robust_mean: bool = False,
+          volume_basis: bool = False, volume_average: bool = False) -> Model:
     """An empty model of fixed ``capacity``; predicts the flat prior N(0.5, 0.25^2) (A9).
 
     ``calibrated`` (default) selects the calibrated model of the module docstring (mass in kg,
@@ -221,7 +239,9 @@ def empty(capacity: int = CAPACITY, *, calibrated: bool = True, additive: bool =
     (calibrated, mass target): the model is averaged with a GP of log density, weighted by
     their evidence (:func:`density_weight`; module docstring). ``robust_mean`` (calibrated,
     mass target): from :data:`MIN_FIT` objects on, the mean is fitted under the Student-t
-    prior :data:`ROBUST_MEAN` (module docstring).
+    prior :data:`ROBUST_MEAN` (module docstring); with ``volume_basis`` the fitted mean is
+    ``b + rho V(beta)`` (module docstring). ``volume_average`` (with ``robust_mean``): the
+    model is averaged with its ``volume_basis`` twin by their evidence (module docstring).
     """
     f = _float()
     log_target = log_mass or volume_mean
@@ -231,6 +251,10 @@ def empty(capacity: int = CAPACITY, *, calibrated: bool = True, additive: bool =
         raise ValueError("density needs the calibrated model of mass (without learn_mean)")
     if robust_mean and (log_target or not calibrated or learn_mean or density):
         raise ValueError("robust_mean needs the calibrated model of mass (no other option)")
+    if (volume_basis or volume_average) and not robust_mean:
+        raise ValueError("volume_basis and volume_average need robust_mean")
+    if volume_basis and volume_average:
+        raise ValueError("volume_average averages with the volume_basis model: give one")
     if hyperprior is None:
         hyperprior = (LOG_HYPERPRIOR if log_target else
                       LEARN_MEAN_HYPERPRIOR if learn_mean else DEFAULT_HYPERPRIOR)
@@ -253,8 +277,10 @@ def empty(capacity: int = CAPACITY, *, calibrated: bool = True, additive: bool =
         log_density=jnp.asarray(volume_mean), natural=jnp.asarray(calibrated),
         gls_mean=jnp.asarray(calibrated), hyper=jnp.asarray(hyper, f),
         mean_prior=jnp.asarray(mean_prior, f),
-        density=_density_gp(capacity) if density else None,
-        robust_mean=jnp.asarray(ROBUST_MEAN, f) if robust_mean else None)
+        density=(_density_gp(capacity) if density else
+                 empty(capacity, robust_mean=True, volume_basis=True) if volume_average else None),
+        robust_mean=jnp.asarray(ROBUST_MEAN, f) if robust_mean else None,
+        volume_slope=jnp.zeros((), f) if volume_basis else None)
 
 
 def _density_gp(capacity: int) -> Model:
@@ -274,12 +300,13 @@ def with_data(model: Model, X, y, mask) -> Model:
     return model._replace(**data, density=dens)
 
 
-def warmup(model: Model) -> int:
-    """How many objects the surprise rule always adds to this model (static): the first (A9),
-    or with ``density=True`` the first :data:`MIN_FIT`: the density GP's width before then is
-    its hyperprior's, wide enough (about a factor 2 in mass) that nothing is surprising, and
-    without data it would never be fitted."""
-    return 1 if model.density is None else MIN_FIT
+def warmup(model: Model):
+    """How many objects ``[]`` the surprise rule always adds to this model: the first (A9; the
+    plain model), or for the calibrated models the first :data:`MIN_FIT`, from which their
+    hyper-parameters are fitted. Before then the GP's width is its hyperprior's (a predictive
+    std of at least 0.18 kg, or a factor 2 for the density GP), so a push rarely surprises it,
+    and a GP that is never given its MIN_FIT-th object is never fitted: it would starve."""
+    return jnp.where(model.natural, MIN_FIT, 1)
 
 
 def add(model: Model, x, y) -> Model:
@@ -334,6 +361,35 @@ def _log_volume(X):
     return jnp.log(jax.vmap(sq.volume)(beta))
 
 
+def _volume_l(X):
+    """``V(beta)`` in litres ``[m]`` for rows ``X [m, 5]``."""
+    return 1e3 * jnp.exp(_log_volume(X))
+
+
+def _basis(model: Model, X, maskf):
+    """Rows ``[p, m]`` of the fitted mean's basis at rows ``X [m, 5]`` weighted by ``maskf``:
+    the constant, and with ``volume_basis`` the volume (L)."""
+    if model.volume_slope is None:
+        return maskf[None]
+    return jnp.stack([maskf, maskf * _volume_l(X)])
+
+
+def _basis_prec(model: Model, curvature):
+    """``[p]`` prior precisions of the fitted mean's coefficients: the t prior's ``curvature``
+    (kg^-2) for the constant, :data:`VOLUME_SLOPE_PRIOR`'s ((kg/L)^-2) for the slope."""
+    prec = [curvature]
+    if model.volume_slope is not None:
+        prec.append(jnp.asarray(VOLUME_SLOPE_PRIOR[1] ** -2, model.X.dtype))
+    return jnp.stack(prec)
+
+
+def _slope_log_prior(model: Model, b):
+    """Log density (normalised) of the slope ``b[1:]`` under :data:`VOLUME_SLOPE_PRIOR`; 0
+    without ``volume_basis``."""
+    mu, sd = VOLUME_SLOPE_PRIOR
+    return jnp.sum(-0.5 * ((b[1:] - mu) / sd) ** 2 - 0.5 * np.log(2 * np.pi * sd**2))
+
+
 def _raw_target(model: Model, X, y, mask):
     """The modelled target of masses ``y``: mass, log mass or log apparent density."""
     ly = jnp.log(jnp.where(mask, y, 1.0))
@@ -352,8 +408,10 @@ def _standardised(model: Model):
     maskf = model.mask.astype(model.X.dtype)
     Xs = (_features(model, model.X) - model.x_mean) / model.x_std * maskf[:, None]
     raw = _raw_target(model, model.X, model.y, model.mask)
-    t = jnp.where(model.mask, (raw - model.y_mean) / model.y_std, 0.0)
-    return Xs, maskf, t
+    t = (raw - model.y_mean) / model.y_std
+    if model.volume_slope is not None:  # the fitted mean's volume term (natural units)
+        t = t - model.volume_slope * _volume_l(model.X)
+    return Xs, maskf, jnp.where(model.mask, t, 0.0)
 
 
 def _gp(model: Model, log_amp, log_length, log_noise, Xs, maskf) -> GaussianProcess:
@@ -376,19 +434,23 @@ def _log_t(prior, b):
     return -0.5 * (dof + 1.0) * jnp.log1p(b**2 / (dof * scale**2))
 
 
-def _robust_offset(prior, gp: GaussianProcess, maskf, t):
-    """MAP of the mean's offset from the t prior's centre (kg) given the GP of the fitted
-    hyper-parameters and the targets ``t`` centred there: maximises ``-A b^2 / 2 + g b +
-    log t(b)`` with ``A = h^T K^-1 h``, ``g = h^T K^-1 t`` (``h`` the mask) by the t prior's EM
-    fixed point ``b = g / (A + (nu + 1) / (nu s^2 + b^2))``, from the likelihood's maximum
-    ``g / A``. Reuses the GP's Cholesky factor."""
-    scale, dof = prior[1], prior[2]
+def _robust_offset(model: Model, gp: GaussianProcess, H, t):
+    """MAP ``[p]`` of the fitted mean's coefficients (the offset from the t prior's centre, kg;
+    with ``volume_basis`` also the slope, kg/L) given the GP of the fitted hyper-parameters, the
+    basis ``H [p, cap]`` and the targets ``t`` centred there: maximises ``-beta^T A beta / 2 +
+    g^T beta + log t(beta_0) + log N(beta_1; mu_rho, s_rho^2)`` (:data:`VOLUME_SLOPE_PRIOR`)
+    with ``A = H K^-1 H^T``, ``g = H K^-1 t`` by the t prior's EM fixed point ``beta = (A +
+    W)^-1 (g + W mu)``, ``W = diag((nu + 1) / (nu s^2 + beta_0^2), s_rho^-2)``, ``mu = (0,
+    mu_rho)``. Reuses the GP's Cholesky factor."""
+    scale, dof = model.robust_mean[1], model.robust_mean[2]
     solve_l = gp.solver.solve_triangular
-    Kinv_h = solve_l(solve_l(maskf[:, None]), transpose=True)[:, 0]
-    A = jnp.maximum(maskf @ Kinv_h, 1e-12)
-    g = Kinv_h @ t
-    step = lambda _, b: g / (A + (dof + 1.0) / (dof * scale**2 + b**2))
-    return jax.lax.fori_loop(0, _IRLS_STEPS, step, g / A)
+    KiH = solve_l(solve_l(H.T), transpose=True)  # [cap, p]
+    A, g = H @ KiH, KiH.T @ t
+    w0 = _basis_prec(model, jnp.asarray(1e-12, t.dtype))
+    g = g + w0 * jnp.zeros_like(w0).at[1:].set(VOLUME_SLOPE_PRIOR[0])
+    step = lambda _, b: jnp.linalg.solve(
+        A + jnp.diag(w0.at[0].set((dof + 1.0) / (dof * scale**2 + b[0] ** 2))), g)
+    return jax.lax.fori_loop(0, _IRLS_STEPS, step, jnp.linalg.solve(A + jnp.diag(w0), g))
 
 
 def _robust_curvature(model: Model):
@@ -474,7 +536,10 @@ def refit(model: Model, *, key=None, bounds: Bounds = DEFAULT_BOUNDS, n_steps: i
     y_mean = jnp.where(model.gls_mean & jnp.isfinite(model.mean_prior[1]), model.mean_prior[0],
                        y_mean)
     model = model._replace(x_mean=x_mean, x_std=x_std, y_mean=y_mean, y_std=y_std)
+    if model.volume_slope is not None:  # refitted from zero, like the offset
+        model = model._replace(volume_slope=jnp.zeros_like(model.volume_slope))
     Xs, maskf, t = _standardised(model)
+    H = _basis(model, model.X, maskf)  # the fitted mean's basis (robust_mean)
 
     lo = jnp.log(jnp.asarray([bounds.amp[0]] + [bounds.length[0]] * D + [bounds.noise[0]], f))
     hi = jnp.log(jnp.asarray([bounds.amp[1]] + [bounds.length[1]] * D + [bounds.noise[1]], f))
@@ -502,9 +567,10 @@ def refit(model: Model, *, key=None, bounds: Bounds = DEFAULT_BOUNDS, n_steps: i
         # gradient path does not matter at the optimum, so it is not differentiated); one
         # Cholesky factor serves the mean and the LML
         gp = _gp(model, *unpack(theta), Xs, maskf)
-        b = jax.lax.stop_gradient(_robust_offset(model.robust_mean, gp, maskf, t))
-        return (-_lml(model, *unpack(theta), Xs, maskf, t - b * maskf, gp=gp)
-                - _log_t(model.robust_mean, b) + 0.5 * jnp.sum(z**2))
+        b = jax.lax.stop_gradient(_robust_offset(model, gp, H, t))
+        return (-_lml(model, *unpack(theta), Xs, maskf, t - b @ H, gp=gp)
+                - _log_t(model.robust_mean, b[0]) - _slope_log_prior(model, b)
+                + 0.5 * jnp.sum(z**2))
 
     opt = optax.lbfgs(linesearch=optax.scale_by_zoom_linesearch(max_linesearch_steps=LS_STEPS))
     vg = optax.value_and_grad_from_state(loss)
@@ -537,8 +603,10 @@ def refit(model: Model, *, key=None, bounds: Bounds = DEFAULT_BOUNDS, n_steps: i
     best = unpack(thetas[jnp.argmin(losses)])
     fitted = model._replace(log_amp=best[0], log_length=best[1], log_noise=best[2])
     if model.robust_mean is not None:  # the fitted mean centres the targets (natural units)
-        b = _robust_offset(model.robust_mean, _gp(model, *best, Xs, maskf), maskf, t)
-        fitted = fitted._replace(y_mean=model.y_mean + b)
+        b = _robust_offset(model, _gp(model, *best, Xs, maskf), H, t)
+        fitted = fitted._replace(y_mean=model.y_mean + b[0])
+        if model.volume_slope is not None:
+            fitted = fitted._replace(volume_slope=b[1])
     # fewer than 2 objects (calibrated: MIN_FIT): the hyper-parameters are not identifiable (one
     # zero target drives c and sigma_n^2 to their lower bounds; 2-3 make the calibrated GP
     # overconfident), so keep the current ones (defaults: the hyperprior's modes; plain model
@@ -603,8 +671,14 @@ def predict(model: Model, Xq, *, include_noise: bool = True, sigma_min: float = 
     r2 = (1.0 - Kinv_h @ Ks) ** 2  # the mean's share of each prediction, squared (eq. 2.42)
     var_n = var_n + jnp.where(model.gls_mean & ~known, r2 / hKh, 0.0)
     if model.robust_mean is not None:  # the fitted mean's uncertainty (Laplace at the MAP)
-        prec = hKh + _robust_curvature(model)
-        var_n = var_n + jnp.where(model.n >= MIN_FIT, r2 / prec, 0.0)
+        H = _basis(model, model.X, maskf)
+        KiH = solve(H.T)  # [cap, p]
+        R = _basis(model, Xq, ones) - KiH.T @ Ks  # [p, m]: each prediction's share of beta
+        P = H @ KiH + jnp.diag(_basis_prec(model, _robust_curvature(model)))
+        var_n = var_n + jnp.where(model.n >= MIN_FIT, jnp.sum(R * jnp.linalg.solve(P, R), 0),
+                                  0.0)
+        if model.volume_slope is not None:
+            mu_n = mu_n + model.volume_slope * _volume_l(Xq)
     if include_noise:
         var_n = var_n + jnp.exp(model.log_noise)
     var_n = jnp.maximum(var_n, 0.0)
@@ -622,16 +696,42 @@ def predict(model: Model, Xq, *, include_noise: bool = True, sigma_min: float = 
     return jnp.where(have, mu, PRIOR_MEAN), jnp.where(have, var, PRIOR_VAR)
 
 
+def _log_evidence(model: Model) -> jax.Array:
+    """Log evidence ``[]`` of the masses seen (natural units) at the fitted hyper-parameters:
+    the LML, and for a fitted mean (``robust_mean``, from :data:`MIN_FIT` objects on) its
+    coefficients integrated out by the Laplace approximation at their MAP, ``log p(beta) +
+    p/2 log 2 pi - 1/2 log det P`` with ``P`` their posterior precision (MacKay 2003, eq. 28.8)."""
+    lml = log_marginal_likelihood(model, natural=True)
+    if model.robust_mean is None:
+        return lml
+    Xs, maskf, _ = _standardised(model)
+    gp = _gp(model, model.log_amp, model.log_length, model.log_noise, Xs, maskf)
+    H = _basis(model, model.X, maskf)
+    solve_l = gp.solver.solve_triangular
+    KiH = solve_l(solve_l(H.T), transpose=True)
+    P = H @ KiH + jnp.diag(_basis_prec(model, _robust_curvature(model)))
+    centre, scale, dof = model.robust_mean
+    b = jnp.stack([model.y_mean - centre] + ([] if model.volume_slope is None
+                                              else [model.volume_slope]))
+    log_t = (jax.scipy.special.gammaln((dof + 1) / 2) - jax.scipy.special.gammaln(dof / 2)
+             - 0.5 * jnp.log(dof * np.pi * scale**2) + _log_t(model.robust_mean, b[0]))
+    occam = (log_t + _slope_log_prior(model, b) + 0.5 * H.shape[0] * _LOG_2PI
+             - 0.5 * jnp.linalg.slogdet(P)[1])
+    return lml + jnp.where(model.n >= MIN_FIT, occam, 0.0)
+
+
 def density_weight(model: Model) -> jax.Array:
-    """Posterior probability ``[]`` of the density GP in a ``density=True`` model: the two GPs'
-    evidence for the masses seen, in kg (the density GP's, of ln(m / V), less ``sum ln m``, the
-    change of variables), at their fitted hyper-parameters (type-II, Rasmussen & Williams 2006,
-    Sec. 5.2), with even prior odds. 1/2 with no data (both GPs then predict A9)."""
+    """Posterior probability ``[]`` of the second GP of an averaged model (``density=True``: the
+    density GP; ``volume_average=True``: the volume-basis GP): the two GPs' evidence for the
+    masses seen, in kg (the density GP's, of ln(m / V), less ``sum ln m``, the change of
+    variables), at their fitted hyper-parameters (type-II, Rasmussen & Williams 2006, Sec. 5.2;
+    fitted means integrated out, :func:`_log_evidence`), with even prior odds. 1/2 with no data
+    (both GPs then predict A9)."""
     if model.density is None:
         return jnp.zeros((), model.X.dtype)
     shape_gp, dens = model._replace(density=None), model.density
     jac = jnp.sum(jnp.where(dens.mask, jnp.log(jnp.where(dens.mask, dens.y, 1.0)), 0.0))
-    gap = (log_marginal_likelihood(dens, natural=True) - jac
-           - log_marginal_likelihood(shape_gp, natural=True))
+    jac = jnp.where(dens.log_density, jac, 0.0)
+    gap = _log_evidence(dens) - jac - _log_evidence(shape_gp)
     # a non-finite evidence (a failed Cholesky) falls back to the shape GP, never a NaN prior
     return jnp.where(jnp.isfinite(gap), jax.nn.sigmoid(gap), 0.0)

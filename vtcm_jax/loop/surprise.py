@@ -14,7 +14,11 @@ With the GP prior ``N(mu_0, sigma_0^2)`` on the object's mass and the filter's f
   an uncertain GP keeps learning instead of starving.
 
 The object is added when ``surprise >= alpha`` or when the dataset is empty (A9: the first
-object is always added). The default, Mahalanobis with ``alpha = 0.5``, is the choice of
+object is always added); a calibrated CM-GP always takes its first ``cmgp.MIN_FIT`` objects
+(:func:`vtcm_jax.cmgp.warmup`: before then its hyper-parameters are not fitted and its width is
+its hyperprior's, which nothing surprises, so it would never be fitted).
+
+The default, Mahalanobis with ``alpha = 0.5``, is the choice of
 ``benchmarks/cross_modal.py``'s sweep (Mahalanobis 0.25 / 0.5 / 1, Bayesian 2 / 3 / 4 nats) on
 seeds 5 and 6 of paper30 and household, which the reported figures (seeds 0-4) do not use, by a
 rule fixed before it ran: of the settings whose surprise GP kept at most 60 % of the objects,
