@@ -89,8 +89,8 @@ def register(subparsers) -> None:
                    help="surprise form (A20; default: the documented sweep's choice)")
     p.add_argument("--alpha", type=float, default=None,
                    help="surprise threshold, in the form's units: Mahalanobis "
-                        "dimensionless, NLL and Bayesian nats, literal kg^4 (default 0.5, the "
-                        "documented sweep's choice)")
+                        f"dimensionless, NLL and Bayesian nats, literal kg^4 (default "
+                        f"{S.ALPHA:g}, the documented sweep's choice)")
     p.add_argument("--cm-gp", default=cmgp.DEFAULT_MODEL,
                    choices=tuple(cmgp.MODELS),
                    help="CM-GP model: robust-mean (default: mass in kg, the flat prior as the "

@@ -18,11 +18,12 @@ object is always added); a calibrated CM-GP always takes its first ``cmgp.MIN_FI
 (:func:`vtcm_jax.cmgp.warmup`: before then its hyper-parameters are not fitted and its width is
 its hyperprior's, which nothing surprises, so it would never be fitted).
 
-The default, Mahalanobis with ``alpha = 0.5``, is the choice of
-``benchmarks/cross_modal.py``'s sweep (Mahalanobis 0.25 / 0.5 / 1, Bayesian 2 / 3 / 4 nats) on
-seeds 5 and 6 of paper30 and household, which the reported figures (seeds 0-4) do not use, by a
-rule fixed before it ran: of the settings whose surprise GP kept at most 60 % of the objects,
-the lowest mean ratio of its MSE after 15 objects to the all-points GP's. All functions are jnp
+The default, Mahalanobis with ``alpha = 0.25``, is the choice of ``benchmarks/cross_modal.py``'s
+sweep (Mahalanobis 0.125 / 0.25 / 0.5 / 1, Bayesian 2 / 3 / 4 nats) on seeds 7 and 8 of
+paper30, household and printed15, which the reported figures (seeds 0-4) do not use, by a rule
+fixed before it ran: of the settings whose surprise GP kept at most 60 % of household's objects
+(the bound of issue 12, which sets it for household), the lowest mean ratio over all runs of its
+MSE after 15 objects to the all-points GP's (benchmarks/README.md). All functions are jnp
 code that broadcasts over objects.
 """
 
@@ -37,7 +38,7 @@ from vtcm_jax.errors import InputError, as_finite_array
 from vtcm_jax.geometry.superquadric import canonical
 
 FORMS = ("mahalanobis", "literal", "nll", "bayesian")
-ALPHA = 0.5  # the sweep's choice (module docstring)
+ALPHA = 0.25  # the sweep's choice (module docstring)
 FORM = "mahalanobis"
 
 
