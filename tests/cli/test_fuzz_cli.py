@@ -23,6 +23,7 @@ import logfactory
 import numpy as np
 import pytest
 
+from vtcm_jax import cmgp
 from vtcm_jax import filter as F
 from vtcm_jax.cli import main
 from vtcm_jax.io import logs as L
@@ -493,7 +494,7 @@ ARG_CASES = [
         "estimate", p[1][0], "--prior", _write(t / "pr.json", '{"X": [[1, 1, 0.03, 0.03, 0.03]], '
                                                '"y": [0.3], "model": "linear"}'),
         "--out", str(t / "r.json")], 2,
-     "model must be one of calibrated, learned-mean, robust-mean, density, plain", "r.json"),
+     f"model must be one of {', '.join(cmgp.MODELS)}, got 'linear'", "r.json"),
     ("simulate-out-is-file", lambda t, p: ["simulate", "--objects", _spec(t), "--out",
                                            _write(t / "f.txt", "x")], 2, "not a folder", None),
     ("demo-out-under-file", lambda t, p: ["demo", "--objects", _spec(t), "--out",

@@ -79,10 +79,10 @@ def test_bayesian_surprise_is_the_kl_divergence_numerically():
 
 
 def test_calibrated_loop_adds_its_first_min_fit_objects_then_by_surprise():
-    """The lifelong loop's learn step with a calibrated CM-GP (the density average, the default
-    robust-mean): its first MIN_FIT (4) objects join the surprise GP even when unsurprising (the
-    filter returns the prior mean), after which an unsurprising object does not; the plain A8
-    GP adds only its first (A9)."""
+    """The lifelong loop's learn step with a calibrated CM-GP (the default robust-mean; every
+    calibrated model shares ``cmgp.warmup``'s rule): its first MIN_FIT (4) objects join the
+    surprise GP even when unsurprising (the filter returns the prior mean), after which an
+    unsurprising object does not; the plain A8 GP adds only its first (A9)."""
     import jax
     import jax.numpy as jnp
 
@@ -95,8 +95,7 @@ def test_calibrated_loop_adds_its_first_min_fit_objects_then_by_surprise():
     betas = jnp.asarray(np.column_stack([rng.uniform(0.4, 1.4, (6, 2)),
                                          rng.uniform(0.03, 0.07, (6, 3))]), jnp.float32)
     gt = jnp.full(6, 0.3)
-    for model, want in (("density", [True] * 4 + [False] * 2),
-                        ("robust-mean", [True] * 4 + [False] * 2),
+    for model, want in (("robust-mean", [True] * 4 + [False] * 2),
                         ("plain", [True] + [False] * 5)):
         cfg = lifelong.LoopConfig(capacity=8, gp_steps=5, cm_gp=model)
         state, added = lifelong.init_state(cfg), []

@@ -43,6 +43,7 @@ from vtcm_jax.cmgp.gp import PRIOR_STD as PRIOR_STD
 from vtcm_jax.cmgp.gp import PRIOR_VAR as PRIOR_VAR
 from vtcm_jax.cmgp.gp import ROBUST_MEAN as ROBUST_MEAN
 from vtcm_jax.cmgp.gp import SIGMA_MIN as SIGMA_MIN
+from vtcm_jax.cmgp.gp import VOLUME_SLOPE_PRIOR as VOLUME_SLOPE_PRIOR
 from vtcm_jax.cmgp.gp import Bounds as Bounds
 from vtcm_jax.cmgp.gp import D as D
 from vtcm_jax.cmgp.gp import HyperPrior as HyperPrior
