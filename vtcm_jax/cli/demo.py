@@ -199,7 +199,7 @@ def run(args) -> int:
         np.asarray(gp_s.y)[keep],
         extra={"note": "surprise CM-GP dataset from vtcm demo", "model": args.cm_gp},
     )
-    figs = report.figures(args.out, gt, hist, flat_m, dt, gp_s, gp_all)
+    figs = report.figures(args.out, gt, hist, flat_m, dt, gp_s, gp_all, alpha=alpha)
     print(
         f"{n} objects in {seconds:.0f} s -> {args.out}/summary.json, "
         + ", ".join(os.path.basename(f) for f in figs)

@@ -194,9 +194,11 @@ def _label(ax, **kw):
 
 
 def figures(
-    out: str, gt, hist: LoopHistory, flat_means, dt: float, gp_s: cmgp.Model, gp_all: cmgp.Model
+    out: str, gt, hist: LoopHistory, flat_means, dt: float, gp_s: cmgp.Model, gp_all: cmgp.Model,
+    *, alpha: float = ALPHA,
 ) -> list[str]:
-    """Write the paper's figures as PNG files into ``out``; returns their paths."""
+    """Write the paper's figures as PNG files into ``out``; returns their paths. ``alpha``: the
+    run's surprise threshold (drawn in Fig. 6b)."""
     # matplotlib costs about a second of every CLI start; only the figures need it
     from matplotlib.figure import Figure
 
@@ -225,7 +227,7 @@ def figures(
     s = np.asarray(hist.surprise)
     added = np.asarray(hist.added)
     axs[1].bar(k, s, color=np.where(added, "tab:blue", "tab:gray"))
-    axs[1].axhline(ALPHA, color="r", ls="--", label=f"threshold alpha = {ALPHA:g}")
+    axs[1].axhline(alpha, color="r", ls="--", label=f"threshold alpha = {alpha:g}")
     _label(axs[1], xlabel="interaction", ylabel="surprise", yscale="log",
            title="Fig. 6b: surprise (blue: added)")
     axs[2].plot(k, 100 * np.asarray(hist.data_used), "b.-", label="data used")
