@@ -208,7 +208,8 @@ class Model(NamedTuple):
     mean_prior: jax.Array  # [2] (mean, variance) of the constant mean, raw target units:
     #                        finite variance (0: known) = a constant kernel term of that
     #                        variance around that mean; inf = vague GLS (eq. 2.42)
-    density: Model | None = None  # the density GP averaged with this one (``density=True``)
+    density: Model | None = None  # the GP averaged with this one: the density GP
+    #                                (``density=True``) or the volume-basis twin (volume_average)
     robust_mean: jax.Array | None = None  # [3] ROBUST_MEAN when the mean is fitted (else None)
     volume_slope: jax.Array | None = None  # [] kg/L, the fitted mean's slope in V(beta)
     #                                        (``volume_basis=True``; else None)
