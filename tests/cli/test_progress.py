@@ -60,3 +60,14 @@ def test_log_file_gets_one_final_line_and_the_stages(monkeypatch):
     lines = stream.getvalue().splitlines()
     assert [ln.split("|")[0] for ln in lines] == ["push:   0%", "push:   0%", "push: 100%"], lines
     assert "compiling" in lines[1] and "3/3" in lines[2]
+
+
+def test_log_bar_is_left_alone_by_tqdm_monitor(monkeypatch):
+    # tqdm's monitor thread redraws a bar whose miniters exceed 1 once maxinterval has passed;
+    # a log bar keeps miniters at 1 after a burst of updates, so a finished bar is not redrawn
+    monkeypatch.setattr(common, "LOG_INTERVAL_S", 0.02)
+    monkeypatch.setattr(sys, "stderr", io.StringIO())
+    with common.progress_bar(total=30, desc="push") as bar:
+        time.sleep(0.05)
+        bar.update(30)
+        assert bar.miniters == 1

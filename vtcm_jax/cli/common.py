@@ -79,5 +79,8 @@ def progress_bar(iterable=None, **kw):
                 self.leave = False
             super().close()
 
-    kw = {"mininterval": LOG_INTERVAL_S, "maxinterval": LOG_INTERVAL_S, "ncols": 120, **kw}
+    # miniters=1 turns off tqdm's dynamic miniters: with it above 1 tqdm's monitor thread
+    # would redraw a finished bar with a new time, a second 100 % line in the log
+    kw = {"mininterval": LOG_INTERVAL_S, "maxinterval": LOG_INTERVAL_S, "miniters": 1,
+          "ncols": 120, **kw}
     return LogBar(iterable, file=_Lines(stream), **kw)
