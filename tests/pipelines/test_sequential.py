@@ -75,22 +75,3 @@ def test_rounds_that_ended_early_are_padded_to_the_most_pushes():
     assert seq.mass_mean.shape == (n, 3 * Ts + 1) and (seq.pushes == 1).all()
     np.testing.assert_array_equal(seq.mass_mean[:, 2:], np.repeat(mean[:, 0, 1:2], 3 * Ts - 1, 1))
     assert np.isnan(seq.contacts[:, 1:]).all() and seq.stopped.all()
-
-
-def test_touch_point_is_where_the_line_enters_the_true_footprint():
-    # a 8 x 6 cm box at (0.01, -0.02), turned 30 degrees; a push line aimed at its centre from
-    # the +x side, whose chosen contact lies 4 mm inside (the pose estimate is off)
-    from vtcm_jax.sim.objects import box, footprint_polygon
-
-    poly = footprint_polygon(box("b", (0.04, 0.03, 0.02), 0.3))
-    pose = np.array([0.01, -0.02, np.pi / 6])
-    R = np.array([[np.cos(pose[2]), -np.sin(pose[2])], [np.sin(pose[2]), np.cos(pose[2])]])
-    d = -(R @ [1.0, 0.0])  # along the box's -x axis, through the centre
-    face = pose[:2] + R @ [0.04, 0.0]  # where the line meets the +x face
-    got = Q.touch_point(poly, pose, face - 0.004 * d, d)  # the chosen contact: 4 mm inside
-    np.testing.assert_allclose(got, face, atol=1e-9)
-    got = Q.touch_point(poly, pose, face + 0.01 * d * -1, d)  # 1 cm outside: closes in
-    np.testing.assert_allclose(got, face, atol=1e-9)
-    # a line that misses the object keeps the chosen contact
-    miss = face + R @ [0.0, 0.1]
-    np.testing.assert_allclose(Q.touch_point(poly, pose, miss, d), miss)

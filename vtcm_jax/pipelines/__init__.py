@@ -53,7 +53,6 @@ from vtcm_jax.pipelines.report import early_mask as early_mask
 from vtcm_jax.pipelines.report import figures as figures
 from vtcm_jax.pipelines.report import order_spread as order_spread
 from vtcm_jax.pipelines.report import summary as summary
-from vtcm_jax.pipelines.sequential import REACH as REACH
 from vtcm_jax.pipelines.sequential import REPOSITION_S as REPOSITION_S
 from vtcm_jax.pipelines.sequential import SEGMENT_S as SEGMENT_S
 from vtcm_jax.pipelines.sequential import Rounds as Rounds
@@ -65,7 +64,6 @@ from vtcm_jax.pipelines.sequential import robot_time as robot_time
 from vtcm_jax.pipelines.sequential import run_rounds as run_rounds
 from vtcm_jax.pipelines.sequential import run_sequences as run_sequences
 from vtcm_jax.pipelines.sequential import take as take
-from vtcm_jax.pipelines.sequential import touch_point as touch_point
 from vtcm_jax.pipelines.study import DT as DT
 from vtcm_jax.pipelines.study import FORCE_NOISE as FORCE_NOISE
 from vtcm_jax.pipelines.study import LITERAL as LITERAL

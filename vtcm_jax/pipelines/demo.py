@@ -187,8 +187,10 @@ def prepare(specs, *, seed: int = 0, n_points: int = 2048, sigma_force: float = 
     the FT 300-S sensor only), for figures of estimates made after the push.
 
     Per object: a seeded random yaw at the table centre, three initial views made into PC_0, a
-    batched EMS fit of all clouds (:func:`look`), a push chosen on the fitted boundary, then
-    the pushes in MJX (batched, one compiled program) with 64 x 64 ray-cast observations
+    batched EMS fit of all clouds (:func:`look`), a push chosen on the fitted boundary and
+    started where a guarded approach along its line touches the object
+    (:func:`vtcm_jax.sim.dataset.touch_point`), then the pushes in MJX (batched, one compiled
+    program) with 64 x 64 ray-cast observations
     (Gaussian depth noise ``sigma_depth`` m) and the pad's force readings.
 
     ``perception``: ``"realistic"`` (default): whole-scene views with the pad waiting beside the
@@ -222,7 +224,7 @@ def prepare(specs, *, seed: int = 0, n_points: int = 2048, sigma_force: float = 
                                 dt=dt, sigma_touch=float(F.default_params().sigma_touch))
     else:
         cs, ds = stable_pushes(betas, fit_pose, keys)
-    pushes = [dataset.Push(i, 0, seen.true_pose0[i], cs[i], ds[i]) for i in range(len(specs))]
+    pushes = dataset.guarded_pushes(specs, range(len(specs)), 0, seen.true_pose0, cs, ds)
     records = [None] * len(specs)
     sensor = sensors.ft300() if force_sensor == "ft300" else None
     for p, inter in dataset.run_pushes(specs, pushes, key=k_sim, duration=PUSH_S,

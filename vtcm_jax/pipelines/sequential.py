@@ -7,9 +7,9 @@ scene runs it from where the last push left the object (at rest: the pushes are 
 batched over objects as one compiled program; the dual filter continues from the last
 posterior (pose, mass and their cross-covariance) through the new push's images and forces.
 Each push starts where a guarded approach along the chosen line first touches the object
-(:func:`touch_point`). The robot stops pushing at the first filter step where the mass
-posterior's relative std ``sigma / mu`` falls to ``stop_std`` (the stopping rule; ``None``:
-never).
+(:func:`vtcm_jax.sim.dataset.touch_point`). The robot stops pushing at the first filter step
+where the mass posterior's relative std ``sigma / mu`` falls to ``stop_std`` (the stopping
+rule; ``None``: never).
 
 Every object runs in every round at a fixed batch position until all have stopped, so its
 pushes, noise and filter draws do not depend on when the others stop: the stopping rule is
@@ -38,7 +38,6 @@ from vtcm_jax.loop.lifelong import LoopConfig, LoopHistory, init_state, learn
 from vtcm_jax.loop.surprise import ALPHA
 from vtcm_jax.pipelines.demo import PUSH_CHOICES, PUSH_S, Seen
 from vtcm_jax.sim import dataset, rollout, sensors
-from vtcm_jax.sim.objects import footprint_polygon
 
 SEGMENT_S = PUSH_S
 """s, one push of a sequence: the paper's 5 s. Chosen on seeds 100-101 of both built-in sets
@@ -49,36 +48,6 @@ REPOSITION_S = 2.0
 """s, moving the finger to the next push: lift, about 0.4 m around the object and down at
 Polyscope's default linear speed of 250 mm/s (UR5e, ``moveL``) is 1.6 s, plus 0.4 s to
 accelerate and settle (project estimate)."""
-
-
-REACH = 0.03
-"""m, how far before and after its chosen contact a guarded approach looks for the object."""
-
-
-def touch_point(poly, pose, contact, direction, reach: float = REACH):
-    """Where a guarded approach along the chosen push line first touches the object: the first
-    crossing of the line ``contact + t direction`` (``t`` from ``-reach``) with the true
-    footprint ``poly [P, 2]`` (object frame) at ``pose [3]``; ``contact`` itself if the line
-    misses it. World, m.
-
-    The contact is chosen on the *estimated* pose (mm off after a push); a real robot moves to
-    the push line and closes in until its force sensor reads contact, so the pad neither starts
-    inside the object (which would kick it) nor hits it at speed. The pad's front then starts
-    where :func:`vtcm_jax.sim.dataset.boundary_push` puts it for a push on the true footprint.
-    """
-    c, s = np.cos(pose[2]), np.sin(pose[2])
-    world = np.asarray(poly, np.float64) @ np.array([[c, s], [-s, c]]) + np.asarray(pose[:2])
-    a, b = world, np.roll(world, -1, axis=0)
-    d = np.asarray(direction, np.float64)
-    o = np.asarray(contact, np.float64) - reach * d
-    e = b - a  # o + t d = a + u e  ->  [d, -e] [t, u]^T = a - o
-    det = -d[0] * e[:, 1] + d[1] * e[:, 0]
-    r = a - o
-    with np.errstate(divide="ignore", invalid="ignore"):
-        t = (-r[:, 0] * e[:, 1] + r[:, 1] * e[:, 0]) / det
-        u = (d[0] * r[:, 1] - d[1] * r[:, 0]) / det
-    ok = (np.abs(det) > 1e-12) & (u >= 0) & (u <= 1) & (t >= 0) & (t <= 2 * reach)
-    return o + np.min(t[ok]) * d if ok.any() else np.asarray(contact, np.float64)
 
 
 def approach_time(force_sensor: str, dt: float) -> float:
@@ -147,7 +116,6 @@ def run_rounds(specs, seen: Seen, prior_mean, prior_var, *, key, params: F.Filte
                                       jnp.asarray(prior_mean, jnp.float32),
                                       jnp.asarray(prior_var, jnp.float32))
     pose = np.asarray(seen.true_pose0, np.float64)
-    polys = [footprint_polygon(specs[g]) for g in idx]  # the simulator's, for the approach
     out = {k: [] for k in Rounds._fields if k not in ("dt", "approach_s")}
     for r in range(rounds):  # sequential by nature: each push depends on the last one's belief
         est = np.asarray(belief.mean[:, :3])
@@ -159,8 +127,7 @@ def run_rounds(specs, seen: Seen, prior_mean, prior_var, *, key, params: F.Filte
             k_r = jax.random.fold_in(k_push, r)
             keys = jax.vmap(lambda i, k=k_r: jax.random.fold_in(k, i))(jnp.arange(n))
             (cs, ds), info = stable_pushes(seen.beta, est, keys), np.full(n, np.nan)
-        pushes = [dataset.Push(int(g), r, pose[j], touch_point(polys[j], pose[j], cs[j], ds[j]),
-                               ds[j]) for j, g in enumerate(idx)]
+        pushes = dataset.guarded_pushes(specs, idx, r, pose, cs, ds)
         at = {int(g): j for j, g in enumerate(idx)}
         records = [None] * n
         for p, inter in dataset.run_pushes(

@@ -46,6 +46,46 @@ def boundary_push(spec: ObjectSpec, pose0, phi: float, offset: float = 0.0):
     return contact, direction
 
 
+REACH = 0.03
+"""m, how far before and after its chosen contact a guarded approach looks for the object."""
+
+
+def touch_point(poly, pose, contact, direction, reach: float = REACH):
+    """Where a guarded approach along the chosen push line first touches the object: the first
+    crossing of the line ``contact + t direction`` (``t`` from ``-reach``) with the true
+    footprint ``poly [P, 2]`` (object frame) at ``pose [3]``; ``contact`` itself if the line
+    misses it. World, m.
+
+    The contact is chosen on the *fitted* shape at the *estimated* pose (mm off, or cm where a
+    partial view misfits the shape); a real robot moves to the push line and closes in until
+    its force sensor reads contact, so the pad neither starts inside the object (which would
+    kick it away, or ride over a thin one) nor hits it at speed. The pad's front then starts
+    where :func:`boundary_push` puts it for a push on the true footprint.
+    """
+    c, s = np.cos(pose[2]), np.sin(pose[2])
+    world = np.asarray(poly, np.float64) @ np.array([[c, s], [-s, c]]) + np.asarray(pose[:2])
+    a, b = world, np.roll(world, -1, axis=0)
+    d = np.asarray(direction, np.float64)
+    o = np.asarray(contact, np.float64) - reach * d
+    e = b - a  # o + t d = a + u e  ->  [d, -e] [t, u]^T = a - o
+    det = -d[0] * e[:, 1] + d[1] * e[:, 0]
+    r = a - o
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (-r[:, 0] * e[:, 1] + r[:, 1] * e[:, 0]) / det
+        u = (d[0] * r[:, 1] - d[1] * r[:, 0]) / det
+    ok = (np.abs(det) > 1e-12) & (u >= 0) & (u <= 1) & (t >= 0) & (t <= 2 * reach)
+    return o + np.min(t[ok]) * d if ok.any() else np.asarray(contact, np.float64)
+
+
+def guarded_pushes(specs, objs, k: int, poses, contacts, directions) -> list[Push]:
+    """Push ``k`` of the objects ``specs[objs[j]]`` at their true ``poses [n, 3]`` along the lines
+    ``contacts [n, 2]``, ``directions [n, 2]`` (world, chosen on the fitted shapes), each started
+    where a guarded approach touches the true footprint (:func:`touch_point`)."""
+    return [Push(int(g), k, np.asarray(poses[j]),
+                 touch_point(footprint_polygon(specs[g]), poses[j], contacts[j], directions[j]),
+                 np.asarray(directions[j])) for j, g in enumerate(objs)]
+
+
 def sample_pushes(specs, pushes_per_object: int, *, seed: int,
                   max_offset: float = np.deg2rad(15.0)) -> list[Push]:
     """Seeded pushes on the true footprint of every object (see module docstring); the loop's
