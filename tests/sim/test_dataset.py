@@ -18,9 +18,9 @@ FACE = POSE[:2] + R @ [0.04, 0.0]  # where the line meets the +x face
 
 def test_touch_point_is_where_the_line_enters_the_true_footprint():
     poly = footprint_polygon(BOX)
-    # a chosen contact 4 mm inside the face (a misfit boundary) backs off to the face, one 1 cm
-    # short of it closes in
-    for chosen in (FACE + 0.004 * D, FACE - 0.01 * D):
+    # a chosen contact 4 mm or 4 cm (the box's centre) inside the face (a misfit boundary)
+    # backs off to the face, one 1 cm short of it closes in
+    for chosen in (FACE + 0.004 * D, FACE + 0.04 * D, FACE - 0.01 * D):
         np.testing.assert_allclose(dataset.touch_point(poly, POSE, chosen, D), FACE, atol=1e-9)
     # a line that misses the object keeps the chosen contact
     miss = FACE + R @ [0.0, 0.1]
