@@ -68,7 +68,10 @@ def prepared(set_name, seed, cache_dir):
     path = os.path.join(cache_dir, f"prep-{set_label(set_name)}-{seed}.pkl")
     if os.path.exists(path):
         with open(path, "rb") as f:
-            return pickle.load(f)
+            prep = pickle.load(f)
+        # scenes cached before the filter's paths started touching (F.touch_start, idempotent)
+        model = F.touch_start(prep.data.model, prep.data.pose0)
+        return prep._replace(data=prep.data._replace(model=model))
     prep = X.prepare(load_objects(set_name), seed=seed)
     tmp = path + ".tmp"
     with open(tmp, "wb") as f:

@@ -36,6 +36,7 @@ from vtcm_jax.filter.dual import run as run
 from vtcm_jax.filter.dual import run_batch as run_batch
 from vtcm_jax.filter.dual import tare_offsets as tare_offsets
 from vtcm_jax.filter.dual import ukf_update as ukf_update
+from vtcm_jax.filter.estimator import TOUCH_REACH as TOUCH_REACH
 from vtcm_jax.filter.estimator import InteractionModel as InteractionModel
 from vtcm_jax.filter.estimator import estimate as estimate
 from vtcm_jax.filter.estimator import estimate_batch as estimate_batch
@@ -45,6 +46,7 @@ from vtcm_jax.filter.estimator import observations_from_logs as observations_fro
 from vtcm_jax.filter.estimator import observe as observe
 from vtcm_jax.filter.estimator import observe_soft as observe_soft
 from vtcm_jax.filter.estimator import process as process
+from vtcm_jax.filter.estimator import touch_start as touch_start
 from vtcm_jax.filter.estimator import unmasked_observations as unmasked_observations
 from vtcm_jax.filter.learn import Tunables as Tunables
 from vtcm_jax.filter.learn import final_errors as final_errors

@@ -26,6 +26,7 @@ from vtcm_jax.dynamics.protocol import AnalyticParams, PushAction, PushState, an
 from vtcm_jax.errors import InputError
 from vtcm_jax.filter import dual as F
 from vtcm_jax.filter import observation
+from vtcm_jax.geometry import superquadric as sq
 from vtcm_jax.geometry.camera import Camera, stack_cameras
 from vtcm_jax.util import compile_cache
 from vtcm_jax.util.padding import stack_rows
@@ -76,6 +77,43 @@ def models_from_logs(inters, betas, pose0, clouds, cloud_masks, *,
         d * f32([it.speed for it in inters])[:, None], f32([it.dt for it in inters]),
         f32(clouds), np.asarray(cloud_masks, bool), f32(pose0),
         stack_cameras([it.cameras["observation"] for it in inters]))
+
+
+TOUCH_REACH = 0.05
+"""m, how far outside the fitted footprint a push's first pad position may lie and still be
+taken as touching it (the guarded approach's reach, :data:`vtcm_jax.sim.dataset.REACH`)."""
+
+
+def touch_start(model: InteractionModel, pose) -> InteractionModel:
+    """``model`` [batch B] with each contact path moved along the push so that it starts on the
+    fitted footprint at ``pose [B, 3]`` (the filter's pose belief at the push start).
+
+    A push starts where a guarded approach touched the object (the logs' convention: the
+    approach's readings are logged apart). Where the fitted shape is smaller than the object
+    along the push line, or the pose estimate lags, the pad's first position lies outside the
+    fitted footprint, and the push model would predict no contact, hence no information on the
+    mass, until the pad reached it (0.2-1.4 s for the 5-36 mm misfits of a few per cent of the
+    demo's pushes). So the path is advanced to the line's first crossing of the footprint, found
+    on the host to 0.1 mm (no shift where the pad starts inside, or where the line misses within
+    :data:`TOUCH_REACH`). The pad's motion, and so the model's pose track, are unchanged.
+    """
+    path = np.asarray(model.pusher, np.float64)  # [B, T+1, 2]
+    v = np.asarray(model.pusher_vel, np.float64)
+    d = v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+    beta = np.asarray(model.push.beta, np.float64)
+    pose = np.asarray(pose, np.float64)
+    t = np.linspace(0.0, TOUCH_REACH, int(round(TOUCH_REACH / 1e-4)) + 1)  # [S] m along the line
+    pts = path[:, :1] + t[None, :, None] * d[:, None]  # [B, S, 2] world
+    c, s = np.cos(pose[:, 2])[:, None], np.sin(pose[:, 2])[:, None]
+    rel = pts - pose[:, None, :2]
+    local = np.stack([c * rel[..., 0] + s * rel[..., 1], -s * rel[..., 0] + c * rel[..., 1]], -1)
+    e2 = np.clip(beta[:, 1], sq.EPS_MIN, sq.EPS_MAX)[:, None]
+    g = (np.abs(local[..., 0] / beta[:, 2:3]) ** (2 / e2)
+         + np.abs(local[..., 1] / beta[:, 3:4]) ** (2 / e2))  # [B, S], <= 1 inside
+    inside = g <= 1.0
+    shift = np.where(inside.any(1) & (np.linalg.norm(v, axis=-1) > 0), t[np.argmax(inside, 1)], 0.0)
+    moved = path + shift[:, None, None] * d[:, None]
+    return model._replace(pusher=jax.numpy.asarray(moved, model.pusher.dtype))
 
 
 def observations_from_log(it, *, occlusion: bool = True, offline: bool = False) -> F.Observations:

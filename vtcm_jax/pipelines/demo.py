@@ -233,7 +233,8 @@ def prepare(specs, *, seed: int = 0, n_points: int = 2048, sigma_force: float = 
                                        progress=progress, status=status,
                                        force_sensor=sensor):
         records[p.obj] = inter
-    models = models_from_logs(records, betas, fit_pose, seen.cloud, seen.cloud_mask)
+    models = F.touch_start(models_from_logs(records, betas, fit_pose, seen.cloud,
+                                            seen.cloud_mask), fit_pose)
     obss = jax.tree.map(jnp.asarray, F.observations_from_logs(records))
     offline = (jax.tree.map(jnp.asarray, F.observations_from_logs(records, offline=True))
                if offline_obs and sensor is not None else None)

@@ -239,8 +239,8 @@ def _log_models(inters, fits, prior, *, n_points, seed, pusher_radius, ids):
     clouds, cmasks = zip(*(fixed_size_cloud(it.cloud, n_points,
                                   np.random.default_rng([int(seed), id_hash(rid)]))
                            for it, rid in zip(inters, ids, strict=True)), strict=True)
-    models = models_from_logs(inters, betas, pose0, np.stack(clouds), np.stack(cmasks),
-                              pusher_radius=pusher_radius)
+    models = F.touch_start(models_from_logs(inters, betas, pose0, np.stack(clouds),
+                                            np.stack(cmasks), pusher_radius=pusher_radius), pose0)
     return F.make_priors(pose0, mean, var), models, betas
 
 

@@ -135,8 +135,8 @@ def run_rounds(specs, seen: Seen, prior_mean, prior_var, *, key, params: F.Filte
                 sigma_force=sigma_force, sigma_depth=sigma_depth, batch=n, progress=progress,
                 force_sensor=sensor, with_views=False):
             records[at[p.obj]] = inter
-        models = models_from_logs(records, seen.beta, seen.fit_pose, seen.cloud,
-                                  seen.cloud_mask)
+        models = F.touch_start(models_from_logs(records, seen.beta, seen.fit_pose, seen.cloud,
+                                                seen.cloud_mask), est)
         obs = jax.tree.map(jnp.asarray, F.observations_from_logs(records))
         res = estimate_batch(belief, obs, models, params,
                              keys=jax.random.split(jax.random.fold_in(k_filter, r), n),
