@@ -46,13 +46,20 @@ def test_path_advances_to_the_footprint_by_the_gap():
     np.testing.assert_array_equal(F.touch_start(got, poses).pusher, got.pusher)
 
 
-def test_no_shift_from_inside_or_where_the_line_misses():
-    R = 0.04
-    betas = [[1.0, 1.0, R, R, 0.05]] * 3
+def test_a_pad_inside_the_fit_backs_off_to_its_boundary():
+    # a 4 cm disc at the origin, the pad starting 12 mm inside it, pushed along -x
+    model = _model([[1.0, 1.0, 0.04, 0.04, 0.05]], np.array([[0.028, 0.0]]), [[-1.0, 0.0]])
+    got = F.touch_start(model, np.zeros((1, 3)))
+    np.testing.assert_allclose(np.asarray(got.pusher) - np.asarray(model.pusher),
+                               np.broadcast_to([0.012, 0.0], (1, 5, 2)), atol=1.5e-4)
+
+
+def test_no_shift_where_the_line_misses_or_the_search_starts_inside():
+    betas = [[1.0, 1.0, 0.04, 0.04, 0.05]] * 2 + [[1.0, 1.0, 0.12, 0.12, 0.05]]
     poses = np.zeros((3, 3))
-    starts = np.array([[0.035, 0.0],  # inside the disc
-                       [0.10, 0.0],  # 6 cm out, beyond TOUCH_REACH
-                       [0.05, 0.06]])  # a line that passes the disc by
+    starts = np.array([[0.10, 0.0],  # 6 cm out, beyond TOUCH_REACH
+                       [0.05, 0.06],  # a line that passes the disc by
+                       [0.0, 0.0]])  # the centre of a 12 cm disc: no boundary within reach
     dirs = np.array([[-1.0, 0.0], [-1.0, 0.0], [-1.0, 0.0]])
     model = _model(betas, starts, dirs)
     np.testing.assert_array_equal(F.touch_start(model, poses).pusher, model.pusher)

@@ -93,16 +93,19 @@ def touch_start(model: InteractionModel, pose) -> InteractionModel:
     along the push line, or the pose estimate lags, the pad's first position lies outside the
     fitted footprint, and the push model would predict no contact, hence no information on the
     mass, until the pad reached it (0.2-1.4 s for the 5-36 mm misfits of a few per cent of the
-    demo's pushes). So the path is advanced to the line's first crossing of the footprint, found
-    on the host to 0.1 mm (no shift where the pad starts inside, or where the line misses within
-    :data:`TOUCH_REACH`). The pad's motion, and so the model's pose track, are unchanged.
+    demo's pushes); where the fit is larger, the model's pad starts inside it and the model's
+    first step jumps the object out. So the path is moved along the push to where the line
+    first enters the footprint, searched from :data:`TOUCH_REACH` back to as far ahead and found
+    on the host to 0.1 mm (no shift where the line misses the footprint, or where the search
+    starts inside it). The pad's motion, and so the model's pose track, are unchanged.
     """
     path = np.asarray(model.pusher, np.float64)  # [B, T+1, 2]
     v = np.asarray(model.pusher_vel, np.float64)
     d = v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
     beta = np.asarray(model.push.beta, np.float64)
     pose = np.asarray(pose, np.float64)
-    t = np.linspace(0.0, TOUCH_REACH, int(round(TOUCH_REACH / 1e-4)) + 1)  # [S] m along the line
+    n = int(round(TOUCH_REACH / 1e-4))
+    t = np.linspace(-TOUCH_REACH, TOUCH_REACH, 2 * n + 1)  # [S] m along the line, 0 at index n
     pts = path[:, :1] + t[None, :, None] * d[:, None]  # [B, S, 2] world
     c, s = np.cos(pose[:, 2])[:, None], np.sin(pose[:, 2])[:, None]
     rel = pts - pose[:, None, :2]
@@ -111,7 +114,8 @@ def touch_start(model: InteractionModel, pose) -> InteractionModel:
     g = (np.abs(local[..., 0] / beta[:, 2:3]) ** (2 / e2)
          + np.abs(local[..., 1] / beta[:, 3:4]) ** (2 / e2))  # [B, S], <= 1 inside
     inside = g <= 1.0
-    shift = np.where(inside.any(1) & (np.linalg.norm(v, axis=-1) > 0), t[np.argmax(inside, 1)], 0.0)
+    ok = inside.any(1) & ~inside[:, 0] & (np.linalg.norm(v, axis=-1) > 0)
+    shift = np.where(ok, t[np.argmax(inside, 1)], 0.0)
     moved = path + shift[:, None, None] * d[:, None]
     return model._replace(pusher=jax.numpy.asarray(moved, model.pusher.dtype))
 
