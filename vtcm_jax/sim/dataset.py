@@ -49,10 +49,10 @@ def boundary_push(spec: ObjectSpec, pose0, phi: float, offset: float = 0.0):
 REACH = 0.05
 """m, how far before and after its chosen contact a guarded approach looks for the object: the
 approach starts this far back along the push line, clear of the fitted boundary's misfits. On
-the built-in sets and printed15 (seeds 0-8, 729 pushes) the chosen contact lay within 1.6 mm of
-the true surface for 99 % of the pushes, and 13-36 mm inside it for five (a cereal box, three
-6 cm hexagonal prisms, a hardcover fitted 140 degrees off in yaw), each of which then gave no
-push force."""
+the built-in sets and printed15 (seeds 0-4, 7 and 8; 567 pushes) the chosen contact lay within
+0.9-2.1 mm of the true surface for 90 % of the pushes (median 0.1 mm) and 5-36 mm inside it for
+13 (the most: a hardcover fitted 140 degrees off in yaw); started there, the pad rode over the
+object or the settle kicked it away, and the push gave no force for a while or at all."""
 
 
 def touch_point(poly, pose, contact, direction, reach: float = REACH):
